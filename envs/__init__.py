@@ -1,0 +1,87 @@
+"""The reset-free racing environment (the paper's MDP over a simulated or the real car).
+
+    env = envs.make(envs.EnvConfig(), residual=True)        # simulated car
+    env = envs.make(cfg, real=True, real_car=RealCarConfig(...))   # the physical car
+
+The simulator is also registered with gymnasium as ``ResetFreeRacing-v0``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+
+import mppi
+from .config import EnvConfig
+from .mdp import Reading, ResetFreeEnv
+from .real import RealCarConfig, RealCarUnavailable
+from .sim import SimCar
+
+SIM_ID = "ResetFreeRacing-v0"
+REAL_ID = "ResetFreeRacingReal-v0"
+
+__all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
+           "SimCar", "make", "base_policy", "env_id", "hparams_table", "record_video"]
+
+
+def env_id(real: bool = False) -> str:
+    return REAL_ID if real else SIM_ID
+
+
+def base_policy(cfg: EnvConfig) -> mppi.MPPI:
+    """The paper's base / reset policy: MPPI at the configured (small) temperature."""
+    return mppi.MPPI(mppi.MPPIConfig(temperature=cfg.base_temperature,
+                                     num_samples=cfg.base_samples, speed_min=cfg.speed_min,
+                                     speed_max=cfg.speed_max, steer_max=cfg.steer_max,
+                                     collision_margin=cfg.collision_margin))
+
+
+def indicator(cfg: EnvConfig):
+    """I(d): the collision indicator of Eq. (2), from the scan only."""
+    margin = cfg.collision_margin
+    return lambda scan: mppi.collision_indicator(scan, margin)
+
+
+def make(cfg: EnvConfig | None = None, residual: bool = False, real: bool = False,
+         real_car: RealCarConfig | None = None, render_mode: str | None = None,
+         base: object | None = None) -> gym.Env:
+    """Build the reset-free env over the simulated car, or the real one with ``real=True``.
+    ``base`` replaces the MPPI base policy (tests use a stand-in of known output).
+    Raises ValueError for a bad setting (the message names it) before any device is touched."""
+    cfg = (cfg or EnvConfig()).validate()
+    if real:
+        from .real import make_real_car
+        car = make_real_car(real_car or RealCarConfig(), cfg)
+        arena = None
+    else:
+        car = SimCar(cfg)
+        arena = (cfg.wall_radius, cfg.inner_radius)
+    env = ResetFreeEnv(car, cfg, base if base is not None else base_policy(cfg),
+                       indicator(cfg), residual=residual, render_mode=render_mode, arena=arena)
+    return env
+
+
+def record_video(env: gym.Env, folder: str, every: int = 25) -> gym.Env:
+    """Episode videos of the simulated car (gymnasium's RecordVideo, every ``every`` episodes)."""
+    return gym.wrappers.RecordVideo(env, folder, episode_trigger=lambda e: e % every == 0,
+                                    disable_logger=True)
+
+
+def hparams_table(args) -> str:
+    """The full config of a run as a markdown table for TensorBoard (nested dataclasses
+    flattened to dotted names, as tyro spells the flags)."""
+    rows = []
+
+    def walk(obj, prefix):
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v):
+                walk(v, f"{prefix}{f.name}.")
+            else:
+                rows.append(f"|{prefix}{f.name}|{v}|")
+
+    walk(args, "")
+    return "|param|value|\n|-|-|\n" + "\n".join(rows)
+
+
+gym.register(id=SIM_ID, entry_point="envs:make", max_episode_steps=None)

@@ -1,0 +1,212 @@
+"""The reset-free MDP of the paper (Sec. III-A), written once for any car.
+
+A *car* is anything that returns a sensor ``Reading`` and takes a (speed, steering) command once
+per 20 ms control period: ``envs.sim.SimCar`` or ``envs.real.RealCar``. Everything else, the
+observation history (Eq. 1), the reward (Eq. 2), the collision indicator, the residual sum and
+the base-policy override (Eq. 4), episode ends and the reset-free reset, lives here.
+
+One control step, as ``step(a)`` runs it:
+    I_t = indicator(scan_t)                                  (from the previous step)
+    applied = a_base_t if I_t else clip(a + w_b * a_base_t)  (Eq. 4)
+    reading_{t+1} = car.step(applied)
+    I_{t+1} = indicator(scan_{t+1}); a_base_{t+1} = base_policy(reading_{t+1})
+    r = w_v v_{t+1} - w_c |v_{t+1}| I_{t+1}                  (Eq. 2, on the state reached)
+    terminated = I_{t+1}; truncated = 500 steps reached
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from .config import EnvConfig
+
+
+@dataclass
+class Reading:
+    """What the car senses at one control tick, in the real car's units."""
+    speed: float      # wheel speed, m/s (negative when reversing)
+    steering: float   # steering angle, rad (left positive)
+    yaw_rate: float   # IMU, rad/s (counter-clockwise positive)
+    accel_x: float    # IMU longitudinal acceleration, m/s^2
+    accel_y: float    # IMU lateral acceleration, m/s^2 (left positive)
+    scan: np.ndarray  # (1081,) ranges, m, beam i at (i - 540) * 0.25 deg; NaN = no return
+    stamp: float      # s
+
+
+class Car(Protocol):
+    def start(self, seed: int | None) -> Reading:
+        """Seeded start: the sim places the car at its initial pose; the real car connects."""
+
+    def step(self, speed: float, steering: float) -> Reading:
+        """Apply the command for one control period; return the reading at the next tick."""
+
+    def hold(self) -> None:
+        """The episode is over: stop and hold while the learner updates."""
+
+    def resume(self) -> Reading:
+        """After a hold: a fresh reading."""
+
+    def close(self) -> None: ...
+
+    def info(self) -> dict:
+        """Extra per-step information (the sim's pose)."""
+
+
+class BasePolicy(Protocol):
+    def __call__(self, reading: Reading) -> np.ndarray:
+        """Base action [speed, steering] for this reading."""
+
+    def seed(self, seed: int | None) -> None: ...
+
+
+# Normalisation bounds of each per-step entry (value -> (value - lo) / (hi - lo), clipped).
+SPEED_BOUNDS = (-3.0, 4.0)       # m/s
+YAW_RATE_BOUNDS = (-8.0, 8.0)    # rad/s (3 m/s on a 0.4 m radius)
+ACCEL_BOUNDS = (-20.0, 20.0)     # m/s^2 (~2 g; wall impacts saturate)
+RANGE_BOUNDS = (0.0, 5.0)        # m (the arena is 3 m across; no return -> 5 m)
+
+
+def downsample_indices(num_beams: int, scan_beams: int = 1081) -> np.ndarray:
+    """Uniform downsample of the scan: beams linspace(0, 1080, n) rounded down."""
+    return np.linspace(0, scan_beams - 1, num_beams).astype(np.int64)
+
+
+class ResetFreeEnv(gym.Env):
+    """Gymnasium env of the reset-free MDP over ``car``. ``residual`` sets w_b = 1 (Eq. 4)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, car: Car, cfg: EnvConfig, base_policy: BasePolicy,
+                 indicator: Callable[[np.ndarray], bool], residual: bool = False,
+                 render_mode: str | None = None, arena: tuple[float, float] | None = None):
+        self.cfg = cfg.validate()
+        self.car, self.base_policy, self.indicator = car, base_policy, indicator
+        self.residual, self.w_b = residual, 1.0 if residual else 0.0
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode, self.arena = render_mode, arena
+        self.cmd_low = np.array([cfg.speed_min, -cfg.steer_max])
+        self.cmd_high = np.array([cfg.speed_max, cfg.steer_max])
+        if residual:  # the learner outputs corrections around the base action
+            half = cfg.residual_scale * (self.cmd_high - self.cmd_low) / 2
+            self.action_space = gym.spaces.Box(-half.astype(np.float32), half.astype(np.float32))
+        else:
+            self.action_space = gym.spaces.Box(self.cmd_low.astype(np.float32),
+                                               self.cmd_high.astype(np.float32))
+        self.beams = downsample_indices(cfg.num_beams)
+        self.step_dim = 5 + cfg.num_beams + 2  # v, omega, a_x, a_y, delta, d (n), a_base (2)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (cfg.history * self.step_dim,),
+                                                np.float32)
+        lo = [SPEED_BOUNDS[0], YAW_RATE_BOUNDS[0], ACCEL_BOUNDS[0], ACCEL_BOUNDS[0],
+              -cfg.steer_max] + [RANGE_BOUNDS[0]] * cfg.num_beams + list(self.cmd_low)
+        hi = [SPEED_BOUNDS[1], YAW_RATE_BOUNDS[1], ACCEL_BOUNDS[1], ACCEL_BOUNDS[1],
+              cfg.steer_max] + [RANGE_BOUNDS[1]] * cfg.num_beams + list(self.cmd_high)
+        self._lo, self._scale = np.array(lo), 1.0 / (np.array(hi) - np.array(lo))
+        self._started = False
+        self.nonfinite_actions = 0
+        self.path: deque = deque(maxlen=250)
+
+    # --- the pieces of one tick ---
+    def _observe(self, reading: Reading) -> None:
+        """Push one reading into the history: its features, I(d) and the base action."""
+        self.reading = reading
+        self.collision = bool(self.indicator(reading.scan))
+        self.base_action = np.clip(np.asarray(self.base_policy(reading), dtype=np.float64),
+                                   self.cmd_low, self.cmd_high)
+        d = reading.scan[self.beams]
+        d = np.where(np.isfinite(d), d, RANGE_BOUNDS[1])  # no return: far away
+        raw = np.concatenate(([reading.speed, reading.yaw_rate, reading.accel_x,
+                               reading.accel_y, reading.steering], d, self.base_action))
+        self.history.append(np.clip((raw - self._lo) * self._scale, 0.0, 1.0))
+        if self.render_mode is not None and "pose" in self.car.info():
+            self.path.append(self.car.info()["pose"][:2])
+
+    def _obs(self) -> np.ndarray:
+        return np.concatenate(self.history).astype(np.float32)
+
+    def _drive(self, command: np.ndarray) -> None:
+        self._observe(self.car.step(float(command[0]), float(command[1])))
+
+    # --- gymnasium API ---
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        reset_steps, timeout = 0, False
+        if seed is not None or not self._started:
+            # the only time the car is placed by hand: a new run from the initial pose
+            if seed is None:
+                seed = int(self.np_random.integers(2**31))
+            self.base_policy.seed(seed)
+            reading = self.car.start(seed)
+            self.history = deque(maxlen=self.cfg.history)
+            for _ in range(self.cfg.history):
+                self._observe(reading)
+            self._started = True
+            self.path.clear()
+        else:
+            # reset-free: the base policy drives until the state is restartable
+            self.history.pop()  # replaced by a fresh reading taken after the pause
+            self._observe(self.car.resume())
+            if self.collision:  # after a truncation the state is already restartable
+                clear = 0
+                while clear < self.cfg.restart_clear_steps:
+                    if reset_steps >= self.cfg.max_reset_steps:
+                        timeout = True
+                        warnings.warn(f"the reset policy did not restore a restartable state "
+                                      f"within {self.cfg.max_reset_steps} steps; starting the "
+                                      f"episode anyway")
+                        break
+                    self._drive(self.base_action)
+                    reset_steps += 1
+                    clear = 0 if self.collision else clear + 1
+        self.episode_steps = 0
+        info = {"reset_steps": reset_steps, "reset_timeout": timeout,
+                "collision": self.collision, "base_action": self.base_action.copy(),
+                "speed": self.reading.speed, **self.car.info()}
+        return self._obs(), info
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (2,):
+            raise ValueError(f"action must have 2 entries [speed, steering], got shape "
+                             f"{np.shape(action)}")
+        base = self.base_action
+        override = self.collision
+        if not np.all(np.isfinite(a)):
+            self.nonfinite_actions += 1  # a learner's NaN/inf never reaches the car
+            applied = base
+        elif override:  # Eq. (4), I(d_t) = 1: the base policy acts as the reset controller
+            applied = base
+        else:  # Eq. (4), I(d_t) = 0: a + w_b * a_base, clipped to the command bounds
+            applied = np.clip(a + self.w_b * base, self.cmd_low, self.cmd_high)
+        self._drive(applied)
+        v = self.reading.speed
+        # Eq. (2) on the state reached: speed reward minus the collision penalty
+        reward = self.cfg.w_v * v - self.cfg.w_c * abs(v) * float(self.collision)
+        self.episode_steps += 1
+        terminated = self.collision
+        truncated = (not terminated) and self.episode_steps >= self.cfg.max_episode_steps
+        if terminated or truncated:
+            self.car.hold()
+        info = {"collision": self.collision, "speed": v, "base_action": base.copy(),
+                "applied_action": np.asarray(applied, dtype=np.float64).copy(),
+                "override": override, "nonfinite_actions": self.nonfinite_actions,
+                "next_base_action": self.base_action.copy(), **self.car.info()}
+        return self._obs(), float(reward), terminated, truncated, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from .render import draw_frame
+        return draw_frame(self.arena, self.car.info().get("pose"), self.reading.scan,
+                          list(self.path), self.collision)
+
+    def close(self):
+        self.car.close()

@@ -1,0 +1,273 @@
+"""The simulated car: F1TENTH-Gym's single-track dynamics in a circular walled arena, with a
+simulated UST-20LX scan, wheel speed, steering and IMU, behind the same interface as the real
+car (``start``/``step``/``hold``/``resume``/``close``/``info``, see ``envs.mdp.Car``).
+
+Everything here is plain Python floats for the dynamics (a 7-state ODE is far cheaper in
+``math`` than in numpy) and one vectorised ray-circle intersection for the scan.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import EnvConfig
+from .mdp import Reading
+
+CONTROL_DT = 0.02  # s, the paper's control period
+PHYSICS_DT = 0.01  # s, F1TENTH-Gym's integration step (two per control period)
+G = 9.81
+
+# Hokuyo UST-20LX: 1081 steps over 270 deg, front step 540, 0.25 deg per step
+SCAN_BEAMS = 1081
+SCAN_ANGLES = (np.arange(SCAN_BEAMS) - 540) * (2 * math.pi / 1440)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """F1TENTH-Gym defaults (mu is taken from EnvConfig)."""
+    C_Sf: float = 4.718
+    C_Sr: float = 5.4562
+    lf: float = 0.15875
+    lr: float = 0.17145
+    h: float = 0.074
+    m: float = 3.74
+    I: float = 0.04712
+    s_min: float = -0.4189
+    s_max: float = 0.4189
+    sv_min: float = -3.2
+    sv_max: float = 3.2
+    v_switch: float = 7.319
+    a_max: float = 9.51
+    v_min: float = -5.0
+    v_max: float = 20.0
+    width: float = 0.31
+    length: float = 0.58
+    lidar_x: float = 0.10  # LiDAR ahead of the centre of gravity, m (body centred on the CG)
+
+
+P = VehicleParams()
+
+
+def pid(speed_cmd: float, steer_cmd: float, v: float, delta: float, p: VehicleParams = P):
+    """F1TENTH-Gym's low-level controller: commanded speed/steering -> (accel, steering vel).
+    Steering is bang-bang at sv_max; speed is proportional with different gains per regime."""
+    diff = steer_cmd - delta
+    sv = math.copysign(p.sv_max, diff) if abs(diff) > 1e-4 else 0.0
+    dv = speed_cmd - v
+    if v > 0.0:
+        kp = 10.0 * p.a_max / p.v_max if dv > 0 else 10.0 * p.a_max / (-p.v_min)
+    else:
+        kp = 2.0 * p.a_max / p.v_max if dv > 0 else 2.0 * p.a_max / (-p.v_min)
+    return kp * dv, sv
+
+
+def constrain(delta: float, v: float, sv: float, accel: float, p: VehicleParams = P):
+    """F1TENTH-Gym's input constraints (steering and acceleration limits)."""
+    if (delta <= p.s_min and sv <= 0) or (delta >= p.s_max and sv >= 0):
+        sv = 0.0
+    else:
+        sv = min(max(sv, p.sv_min), p.sv_max)
+    pos_limit = p.a_max * p.v_switch / v if v > p.v_switch else p.a_max
+    if (v <= p.v_min and accel <= 0) or (v >= p.v_max and accel >= 0):
+        accel = 0.0
+    else:
+        accel = min(max(accel, -p.a_max), pos_limit)
+    return sv, accel
+
+
+def derivatives(s, sv: float, accel: float, mu: float, saturating: bool, p: VehicleParams = P):
+    """Single-track model, state s = (x, y, delta, v, yaw, yaw_rate, beta), inputs already
+    constrained. Linear tyres F_y = mu * C * F_z * alpha (F1TENTH-Gym, algebraically the same
+    as its closed form) or saturating F_y = mu * F_z * tanh(C * alpha). Kinematic whenever
+    v < 0.5 (signed switch: reversing stays kinematic, where the dynamic form is unstable)."""
+    x, y, delta, v, yaw, r, beta = s
+    lwb = p.lf + p.lr
+    if v < 0.5:
+        tan_d = math.tan(delta)
+        beta_k = math.atan(tan_d * p.lr / lwb)
+        cd = math.cos(delta)
+        return (v * math.cos(yaw + beta_k), v * math.sin(yaw + beta_k), sv, accel,
+                v * tan_d / lwb,
+                accel * tan_d / lwb + v * sv / (lwb * cd * cd), 0.0)
+    fzf = p.m * (G * p.lr - accel * p.h) / lwb  # normal loads with load transfer
+    fzr = p.m * (G * p.lf + accel * p.h) / lwb
+    af = delta - beta - p.lf * r / v  # slip angles
+    ar = -beta + p.lr * r / v
+    if saturating:
+        fyf = mu * fzf * math.tanh(p.C_Sf * af)
+        fyr = mu * fzr * math.tanh(p.C_Sr * ar)
+    else:
+        fyf = mu * p.C_Sf * fzf * af
+        fyr = mu * p.C_Sr * fzr * ar
+    return (v * math.cos(yaw + beta), v * math.sin(yaw + beta), sv, accel, r,
+            (p.lf * fyf - p.lr * fyr) / p.I, (fyf + fyr) / (p.m * v) - r)
+
+
+def rk4(s, sv, accel, dt, mu, saturating):
+    k1 = derivatives(s, sv, accel, mu, saturating)
+    s2 = tuple(a + 0.5 * dt * b for a, b in zip(s, k1))
+    k2 = derivatives(s2, sv, accel, mu, saturating)
+    s3 = tuple(a + 0.5 * dt * b for a, b in zip(s, k2))
+    k3 = derivatives(s3, sv, accel, mu, saturating)
+    s4 = tuple(a + dt * b for a, b in zip(s, k3))
+    k4 = derivatives(s4, sv, accel, mu, saturating)
+    return tuple(a + dt / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
+
+
+def footprint_hits_wall(x: float, y: float, yaw: float, wall_radius: float,
+                        inner_radius: float, p: VehicleParams = P) -> bool:
+    """True if the car's rectangle (centred on the CG) touches the outer or the inner wall."""
+    c, s_ = math.cos(yaw), math.sin(yaw)
+    hl, hw = p.length / 2, p.width / 2
+    r2 = wall_radius * wall_radius
+    for dx, dy in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):
+        cx, cy = x + c * dx - s_ * dy, y + s_ * dx + c * dy
+        if cx * cx + cy * cy >= r2:  # a rectangle lies inside a disk iff its corners do
+            return True
+    if inner_radius > 0:
+        # closest point of the rectangle to the arena centre, in the car frame
+        lx, ly = -(c * x + s_ * y), -(-s_ * x + c * y)
+        qx, qy = min(max(lx, -hl), hl), min(max(ly, -hw), hw)
+        if (lx - qx) ** 2 + (ly - qy) ** 2 <= inner_radius * inner_radius:
+            return True
+    return False
+
+
+def ray_ranges(px: float, py: float, yaw: float, wall_radius: float, inner_radius: float,
+               angles: np.ndarray = SCAN_ANGLES) -> np.ndarray:
+    """Exact distance from (px, py) along each beam to the first wall (ray-circle)."""
+    cth, sth = np.cos(angles), np.sin(angles)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    ux, uy = cy * cth - sy * sth, sy * cth + cy * sth
+    b = px * ux + py * uy
+    c_out = px * px + py * py - wall_radius * wall_radius  # < 0: inside the wall
+    ranges = -b + np.sqrt(np.maximum(b * b - c_out, 0.0))
+    if inner_radius > 0:
+        disc = b * b - (px * px + py * py - inner_radius * inner_radius)
+        hit = disc >= 0
+        t_in = -b - np.sqrt(np.where(hit, disc, 0.0))
+        hit &= t_in > 0
+        ranges = np.where(hit, np.minimum(ranges, t_in), ranges)
+    return ranges
+
+
+class SimCar:
+    """The simulated car. Nothing ever teleports it except ``start`` (a seeded reset)."""
+
+    def __init__(self, cfg: EnvConfig):
+        self.cfg = cfg.validate()
+        self.saturating = cfg.tyre_model == "saturating"
+        self._cos = np.cos(SCAN_ANGLES)
+        self._sin = np.sin(SCAN_ANGLES)
+        self.rng = np.random.default_rng()
+        self.state = (0.0,) * 7
+        self.t = 0.0
+
+    # --- the Car interface ---
+    def start(self, seed: int | None) -> Reading:
+        """Place the car at the initial pose (mid-track, heading counter-clockwise) and reseed."""
+        self.rng = np.random.default_rng(seed)
+        r0 = 0.5 * (self.cfg.wall_radius + self.cfg.inner_radius)
+        self.state = (0.0, -r0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.t = 0.0
+        self.contact = False
+        self.steer_buffer = deque([0.0, 0.0], maxlen=2)  # F1TENTH-Gym's 2-step steering delay
+        self.cmd_queue = deque([(0.0, 0.0)] * self.cfg.action_delay)
+        self._prev_vel = (0.0, 0.0)
+        reading = self._sense(0.0, 0.0)
+        self.readings = deque([reading] * (self.cfg.obs_delay + 1), maxlen=self.cfg.obs_delay + 1)
+        return self.readings[0]
+
+    def step(self, speed: float, steering: float) -> Reading:
+        """Apply a command for one 20 ms control period and return the next reading."""
+        self.cmd_queue.append((float(speed), float(steering)))
+        speed, steering = self.cmd_queue.popleft()
+        vel0 = self._world_velocity()
+        for _ in range(round(CONTROL_DT / PHYSICS_DT)):
+            self._physics_step(speed, steering)
+        vel1 = self._world_velocity()
+        # IMU acceleration: change of the CG velocity over the period, in the body frame
+        ax_w, ay_w = (vel1[0] - vel0[0]) / CONTROL_DT, (vel1[1] - vel0[1]) / CONTROL_DT
+        yaw = self.state[4]
+        ax = math.cos(yaw) * ax_w + math.sin(yaw) * ay_w
+        ay = -math.sin(yaw) * ax_w + math.cos(yaw) * ay_w
+        self.t += CONTROL_DT
+        self.readings.append(self._sense(ax, ay))
+        return self.readings[0]
+
+    def hold(self) -> None:
+        """Episode over, the learner updates: the state is kept as it is, or with
+        ``pause_brake`` the car brakes to a stop like the real car (at most 5 s)."""
+        if not self.cfg.pause_brake:
+            return
+        for _ in range(int(5.0 / PHYSICS_DT)):
+            if abs(self.state[3]) < 0.01:
+                break
+            self._physics_step(0.0, self.state[2])
+        x, y, delta, v, yaw, r, beta = self.state
+        self.state = (x, y, delta, 0.0, yaw, 0.0, 0.0)
+
+    def resume(self) -> Reading:
+        """A fresh reading after a pause (no time passes in the sim)."""
+        if self.cfg.pause_brake:
+            reading = self._sense(0.0, 0.0)
+            self.readings = deque([reading] * len(self.readings), maxlen=self.readings.maxlen)
+        return self.readings[0]
+
+    def close(self) -> None:
+        pass
+
+    def info(self) -> dict:
+        x, y, _, _, yaw, _, _ = self.state
+        return {"pose": (x, y, yaw), "contact": self.contact}
+
+    # --- internals ---
+    def _world_velocity(self):
+        _, _, _, v, yaw, _, beta = self.state
+        return v * math.cos(yaw + beta), v * math.sin(yaw + beta)
+
+    def _physics_step(self, speed: float, steering: float) -> None:
+        s = self.state
+        steering = min(max(steering, P.s_min), P.s_max)
+        delayed = self.steer_buffer[0]
+        self.steer_buffer.append(steering)
+        accel, sv = pid(speed, delayed, s[3], s[2])
+        sv, accel = constrain(s[2], s[3], sv, accel)
+        new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating)
+        if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
+            tan_d = math.tan(new[2])
+            beta = math.atan(tan_d * P.lr / (P.lf + P.lr))
+            new = new[:5] + (new[3] * tan_d / (P.lf + P.lr), beta)
+        R, Rin = self.cfg.wall_radius, self.cfg.inner_radius
+        self.contact = footprint_hits_wall(new[0], new[1], new[4], R, Rin)
+        if self.contact:
+            # bumper contact: move only as far as the wall allows (bisection), then stop dead
+            lo, hi = 0.0, 1.0
+            for _ in range(8):
+                mid = 0.5 * (lo + hi)
+                pose = [a + mid * (b - a) for a, b in zip(s[:5], new[:5])]
+                if footprint_hits_wall(pose[0], pose[1], pose[4], R, Rin):
+                    hi = mid
+                else:
+                    lo = mid
+            x, y, _, _, yaw = [a + lo * (b - a) for a, b in zip(s[:5], new[:5])]
+            new = (x, y, new[2], 0.0, yaw, 0.0, 0.0)
+        self.state = new
+
+    def _sense(self, ax: float, ay: float) -> Reading:
+        x, y, delta, v, yaw, r, _ = self.state
+        cfg = self.cfg
+        lx, ly = x + P.lidar_x * math.cos(yaw), y + P.lidar_x * math.sin(yaw)
+        ranges = ray_ranges(lx, ly, yaw, cfg.wall_radius, cfg.inner_radius)
+        if cfg.lidar_noise > 0:
+            ranges = ranges + self.rng.normal(0.0, cfg.lidar_noise, SCAN_BEAMS)
+        ranges[ranges > cfg.lidar_max_range] = np.nan  # no return
+        if cfg.imu_noise > 0:
+            n = self.rng.normal(0.0, cfg.imu_noise, 3)
+            r, ax, ay = r + n[0], ax + 10 * n[1], ay + 10 * n[2]
+        return Reading(speed=v, steering=delta, yaw_rate=r, accel_x=ax, accel_y=ay,
+                       scan=ranges, stamp=self.t)

@@ -1,0 +1,395 @@
+"""MPPI: the paper's model-based controller (Sec. III-C, Eq. 5).
+
+Inside the environment it is the base policy (its action is part of the state and the base of
+the residual, Eq. 4) and the reset policy after a collision, at temperature 0.001. Run alone,
+``python mppi.py`` is the non-learning baseline at temperature 0.1.
+
+What it gets is what the real car has: the LiDAR scan, the wheel speed and the steering angle.
+No localisation: the cost map is built from the current scan in the car's (LiDAR) frame and the
+predicted states live in that frame too.
+
+Pieces, top to bottom: the LiDAR geometry, the collision indicator, the cost map, the kinematic
+bicycle model, the sampler and update, and the baseline script. numpy only.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Hokuyo UST-20LX: 1081 steps over 270 deg, front step 540, 0.25 deg per step, min range 20 mm
+SCAN_BEAMS = 1081
+SCAN_ANGLES = (np.arange(SCAN_BEAMS) - 540) * (2 * math.pi / 1440)
+SCAN_COS, SCAN_SIN = np.cos(SCAN_ANGLES), np.sin(SCAN_ANGLES)
+LIDAR_MIN_RANGE = 0.02
+
+
+@dataclass
+class MPPIConfig:
+    num_samples: int = 1024
+    """sampled action sequences per solve"""
+    horizon: int = 10
+    """T, prediction steps (the paper's 10)"""
+    dt: float = 0.01
+    """s per prediction step (the paper's 10 ms)"""
+    temperature: float = 0.001
+    """lambda of Eq. (5): 0.001 for the base / reset policy, 0.1 for the baseline"""
+    noise_speed: float = 1.0
+    """std of the speed perturbations, m/s"""
+    noise_steer: float = 0.2
+    """std of the steering perturbations, rad"""
+    speed_min: float = -1.0
+    """lowest speed command, m/s (reverse, to back out of walls)"""
+    speed_max: float = 3.0
+    """highest speed command, m/s"""
+    steer_max: float = 0.4189
+    """steering bound, rad"""
+    w_v: float = 1.0
+    """speed weight of the reward model (Eq. 2)"""
+    w_c: float = 1.0
+    """collision weight of the reward model (Eq. 2)"""
+    w_clear: float = 1.0
+    """weight of the clearance cost near obstacles (beyond Eq. 2, see rollout_reward)"""
+    w_stuck: float = 2.0
+    """cost per predicted step in collision (beyond Eq. 2): staying in a wall must cost more
+    than reversing out of it (|speed_min| * w_v per step)"""
+    reset_dt: float = 0.05
+    """s per prediction step in reset mode (in collision now, or within reset_hold solves of
+    it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
+    reset_hold: int = 10
+    """solves that reset mode lasts after the last collision (hysteresis)"""
+    collision_margin: float = 0.05
+    """m around the footprint that counts as a collision"""
+    # the car as the planner models it (F1TENTH geometry and actuator limits)
+    wheelbase: float = 0.3302
+    lr: float = 0.17145
+    length: float = 0.58
+    width: float = 0.31
+    lidar_x: float = 0.10
+    """LiDAR ahead of the centre of gravity, m"""
+    a_max: float = 9.51
+    sv_max: float = 3.2
+    # cost map
+    resolution: float = 0.025
+    """m per cost-map cell"""
+    clearance: float = 0.25
+    """m beyond the lethal distance over which the clearance cost falls from 1 to 0"""
+    extent: float = 1.2
+    """the cost map covers +-extent m around the LiDAR"""
+
+    def validate(self) -> "MPPIConfig":
+        for name in ("num_samples", "horizon"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"MPPIConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("temperature", "dt", "reset_dt", "resolution", "extent", "steer_max", "speed_max"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
+        for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
+                     "collision_margin"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"MPPIConfig.{name} must be >= 0, got {v}")
+        if self.speed_min >= self.speed_max:
+            raise ValueError(f"MPPIConfig.speed_min ({self.speed_min}) must be below "
+                             f"speed_max ({self.speed_max})")
+        return self
+
+
+def scan_points(scan: np.ndarray) -> np.ndarray:
+    """(N, 2) obstacle points in the LiDAR frame. NaN, infinite, zero and below-minimum ranges
+    are the LiDAR's error codes, i.e. no return: such beams contribute no obstacle."""
+    scan = np.asarray(scan, dtype=np.float64)
+    if scan.shape != (SCAN_BEAMS,):
+        raise ValueError(f"scan must have {SCAN_BEAMS} ranges, got shape {scan.shape}")
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE)
+    r = scan[ok]
+    return np.stack((r * SCAN_COS[ok], r * SCAN_SIN[ok]), axis=1)
+
+
+def footprint_circles(length: float = 0.58, width: float = 0.31, margin: float = 0.05):
+    """The car's footprint as a capsule of three circles on its axis: (offsets from the centre
+    of gravity, radius). Radius width/2 + margin; the end circles sit width/4 inside the
+    bumpers, so the capsule covers the whole rectangle with at least 2 cm to spare (5 cm at
+    the sides, 3 cm at the corners, 13 cm ahead and behind)."""
+    end = length / 2 - width / 4
+    return np.array([-end, 0.0, end]), width / 2 + margin
+
+
+def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
+                        width: float = 0.31, lidar_x: float = 0.10) -> bool:
+    """I(d) of Eq. (2): a scan return inside the footprint capsule (see footprint_circles).
+    Only the scan is used, so the real car runs the same function; MPPI's cost map tests
+    predicted states against the same capsule."""
+    pts = scan_points(scan)
+    offsets, radius = footprint_circles(length, width, margin)
+    dx = pts[:, 0:1] + lidar_x - offsets[None, :]
+    return bool((dx * dx + pts[:, 1:2] ** 2 <= radius * radius).any())
+
+
+class CostMap:
+    """Grid around the LiDAR, built from one scan, holding a cost level in [0, 1] per cell:
+    1 where a footprint circle centred on the cell would touch a return (lethal), falling
+    linearly to 0 over the next ``clearance`` metres (a cone kernel convolved with the
+    occupancy, capped at 1). Cells behind a return (farther along a beam than what the beam
+    hit) are unknown and lethal, so a predicted state can never tunnel through a wall; the
+    90 degrees behind the car, which the LiDAR cannot see, count as free. The convolutions
+    run as one batch of FFTs."""
+
+    def __init__(self, cfg: MPPIConfig):
+        self.cfg = cfg
+        self.res = cfg.resolution
+        self.r_lethal = footprint_circles(cfg.length, cfg.width, cfg.collision_margin)[1]
+        r_out = self.r_lethal + cfg.clearance
+        pad = int(math.ceil(r_out / self.res)) + 1
+        self.n = int(math.ceil(2 * cfg.extent / self.res)) + 2 * pad  # padded grid side
+        self.pad = pad
+        # kernels centred at cell (0, 0) of the circular FFT grid
+        k = np.arange(self.n)
+        k = np.where(k > self.n // 2, k - self.n, k) * self.res
+        dist = np.hypot(k[:, None], k[None, :])
+        lethal = (dist <= self.r_lethal).astype(np.float32)
+        cone = np.clip((r_out - dist) / max(cfg.clearance, 1e-9), 0.0, 1.0).astype(np.float32)
+        self.kernel_f = np.fft.rfft2(np.stack((lethal, cone)))
+        self.origin = -cfg.extent - pad * self.res  # coordinate of the lower edge of cell 0
+        self.inv_res = 1.0 / self.res
+        self.level = np.zeros(self.n * self.n, dtype=np.float32)
+        # polar coordinates of every cell centre, for the unknown-space rule
+        c = self.origin + (np.arange(self.n) + 0.5) * self.res
+        cx, cy = np.meshgrid(c, c, indexing="ij")
+        beam = np.rint(np.arctan2(cy, cx) / (2 * math.pi / 1440)).astype(np.int64) + 540
+        self.cell_beam = np.clip(beam, 0, SCAN_BEAMS - 1).reshape(-1)
+        self.cell_seen = ((beam >= 0) & (beam < SCAN_BEAMS)).reshape(-1)
+        self.cell_range = np.hypot(cx, cy).reshape(-1)
+
+    def build(self, scan: np.ndarray) -> "CostMap":
+        pts = scan_points(scan)
+        idx = np.floor((pts - self.origin) * self.inv_res).astype(np.int64)
+        ok = np.all((idx >= self.pad) & (idx < self.n - self.pad), axis=1)
+        occ = np.zeros(self.n * self.n, dtype=np.float32)
+        occ[idx[ok, 0] * self.n + idx[ok, 1]] = 1.0
+        conv = np.fft.irfft2(np.fft.rfft2(occ.reshape(self.n, self.n))[None] * self.kernel_f,
+                             s=(self.n, self.n))
+        level = np.minimum(conv[1], 0.999).reshape(-1)
+        level[conv[0].reshape(-1) > 0.5] = 1.0
+        with np.errstate(invalid="ignore"):
+            ranges = np.where(np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE), scan, np.inf)
+        level[self.cell_seen & (self.cell_range > ranges[self.cell_beam])] = 1.0
+        self.level = level.astype(np.float32)
+        return self
+
+    def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Cost level at points in the LiDAR frame (1 = lethal); beyond the map the nearest
+        border cell answers (the map is sized so that the planner's reach stays inside)."""
+        i = np.clip(((x - self.origin) * self.inv_res).astype(np.int32), 0, self.n - 1)
+        j = np.clip(((y - self.origin) * self.inv_res).astype(np.int32), 0, self.n - 1)
+        return self.level[i * self.n + j]
+
+
+class MPPI:
+    """Sampling-based MPC (Eq. 5) over the kinematic bicycle model. ``solve`` returns the first
+    action [speed, steering] of the updated mean sequence and keeps the rest as the warm start.
+
+    Model (state at the centre of gravity, in the LiDAR frame of the current scan):
+        beta = atan(lr / L * tan(delta)), x' = v cos(yaw + beta), y' = v sin(yaw + beta),
+        yaw' = v tan(delta) / L,
+    with the actuators as the car's low-level controller has them: steering slews toward the
+    command at sv_max, speed follows the command proportionally, bounded by a_max."""
+
+    def __init__(self, cfg: MPPIConfig | None = None, seed: int | None = None):
+        self.cfg = (cfg or MPPIConfig()).validate()
+        self.cfg.num_samples, self.cfg.horizon = int(self.cfg.num_samples), int(self.cfg.horizon)
+        self.costmap = CostMap(self.cfg)
+        self.low = np.array([self.cfg.speed_min, -self.cfg.steer_max])
+        self.high = np.array([self.cfg.speed_max, self.cfg.steer_max])
+        self.sigma = np.array([self.cfg.noise_speed, self.cfg.noise_steer])
+        self.circles = footprint_circles(self.cfg.length, self.cfg.width,
+                                         self.cfg.collision_margin)[0]
+        self.seed(seed)
+
+    def seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.mean = np.zeros((self.cfg.horizon, 2))
+        self.since_collision = self.cfg.reset_hold  # solves since the last collision
+
+    def __call__(self, reading) -> np.ndarray:
+        """Base-policy interface of envs.mdp: a Reading in, an action out."""
+        return self.solve(reading.scan, reading.speed, reading.steering)
+
+    def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
+                       dt: float | None = None) -> np.ndarray:
+        """Predicted cumulative reward of each action sequence (K, T, 2) on the current cost
+        map. Per predicted step, with I the footprint capsule touching a lethal cell:
+            Eq. (2)                      w_v v (1 - I) - w_c |v| I
+            beyond Eq. (2)               - w_stuck I - w_clear * clearance level
+        A state in collision earns no speed reward (the wall stops the car) and costs w_stuck,
+        and the clearance level rises to 1 over the last ``clearance`` metres before a
+        collision: together they make reversing out of a contact the best plan, where Eq. (2)
+        alone is flat. A rollout that has been clear and hits again stays in collision (it
+        cannot drive through the wall)."""
+        c = self.cfg
+        dt = c.dt if dt is None else dt
+        K, T = actions.shape[:2]
+        xs, ys, yaws, vs = (np.empty((T, K), dtype=np.float32) for _ in range(4))
+        x = np.full(K, -c.lidar_x, dtype=np.float32)
+        y = np.zeros(K, dtype=np.float32)
+        yaw = np.zeros(K, dtype=np.float32)
+        v = np.full(K, speed, dtype=np.float32)
+        delta = np.full(K, steering, dtype=np.float32)
+        kp_fwd, kp_brake = 10 * c.a_max / 20.0, 10 * c.a_max / 5.0  # F1TENTH low-level gains
+        kp_rev, kp_rev_brake = 2 * c.a_max / 5.0, 2 * c.a_max / 20.0
+        dsv, k_beta = c.sv_max * dt, c.lr / c.wheelbase
+        cmd = np.ascontiguousarray(actions.transpose(1, 2, 0), dtype=np.float32)  # (T, 2, K)
+        for t in range(T):
+            delta += np.clip(cmd[t, 1] - delta, -dsv, dsv)
+            dv = cmd[t, 0] - v
+            kp = np.where(v > 0, np.where(dv > 0, kp_fwd, kp_brake),
+                          np.where(dv > 0, kp_rev_brake, kp_rev))
+            v += np.clip(kp * dv, -c.a_max, c.a_max) * dt
+            tan_d = np.tan(delta)
+            heading = yaw + np.arctan(k_beta * tan_d)
+            x += v * np.cos(heading) * dt
+            y += v * np.sin(heading) * dt
+            yaw += v * tan_d * (dt / c.wheelbase)
+            xs[t], ys[t], yaws[t], vs[t] = x, y, yaw, v
+        # footprint circles of every predicted state, looked up in one go
+        cy, sy = np.cos(yaws), np.sin(yaws)
+        o = self.circles[:, None, None]
+        level = self.costmap.lookup(xs + o * cy, ys + o * sy).max(axis=0)  # (T, K)
+        hit = level >= 1.0
+        # once clear, a new hit is a crash that lasts for the rest of the horizon
+        clear_before = np.logical_or.accumulate(~hit, axis=0)
+        clear_before = np.concatenate((np.zeros((1, K), bool), clear_before[:-1]))
+        hit |= np.logical_or.accumulate(hit & clear_before, axis=0)
+        level[hit] = 1.0
+        r = np.where(hit, -(c.w_c * np.abs(vs) + c.w_stuck), c.w_v * vs) - c.w_clear * level
+        return r.sum(axis=0, dtype=np.float64)
+
+    def solve(self, scan: np.ndarray, speed: float, steering: float) -> np.ndarray:
+        c = self.cfg
+        if not (math.isfinite(speed) and math.isfinite(steering)):
+            raise ValueError(f"MPPI needs a finite speed and steering, got {speed}, {steering}")
+        self.costmap.build(scan)
+        # in collision now: the reset policy plans over a longer step to see its way out
+        if collision_indicator(scan, c.collision_margin, c.length, c.width, c.lidar_x):
+            self.since_collision = 0
+        else:
+            self.since_collision += 1
+        reset_mode = self.since_collision < c.reset_hold
+        noise = self.rng.standard_normal((c.num_samples, c.horizon, 2), dtype=np.float32)
+        noise *= self.sigma.astype(np.float32)
+        noise[0] = 0.0  # the previous solution itself is always a candidate
+        actions = np.clip(self.mean[None] + noise, self.low, self.high)
+        reward = self.rollout_reward(actions, speed, steering,
+                                     c.reset_dt if reset_mode else c.dt)
+        # Eq. (5) solved by importance weighting: w ~ exp(R / lambda)
+        w = np.exp((reward - reward.max()) / c.temperature)
+        w /= w.sum()
+        self.mean = np.einsum("k,ktd->td", w, actions)
+        first = self.mean[0].copy()
+        self.mean = np.concatenate((self.mean[1:], self.mean[-1:]))  # warm start, shifted
+        return first
+
+
+# ---------------------------------------------------------------------------------------------
+# `python mppi.py`: the non-learning baseline, logged like the learners
+# ---------------------------------------------------------------------------------------------
+def _baseline_args():
+    from envs import EnvConfig, RealCarConfig  # imported here: envs imports this module
+
+    @dataclass
+    class Args:
+        exp_name: str = "mppi"
+        """the name of this experiment"""
+        seed: int = 1
+        """seed of the experiment"""
+        total_episodes: int = 200
+        """episodes to run (the paper's budget)"""
+        temperature: float = 0.1
+        """MPPI temperature of the baseline (the paper's 0.1)"""
+        num_samples: int = 1024
+        """MPPI samples of the baseline"""
+        real: bool = False
+        """drive the physical car instead of the simulator"""
+        capture_video: bool = False
+        """record videos of the simulated car (runs/{run_name}/videos)"""
+        env: EnvConfig = field(default_factory=EnvConfig)
+        """the environment (the base / reset policy keeps its own temperature)"""
+        real_car: RealCarConfig = field(default_factory=RealCarConfig)
+        """the real car's devices (with --real)"""
+
+    return Args
+
+
+def main() -> None:
+    import random
+    import sys
+
+    import tyro
+    from torch.utils.tensorboard import SummaryWriter
+
+    import envs
+
+    args = tyro.cli(_baseline_args())
+    if args.total_episodes < 1:
+        sys.exit(f"error: --total-episodes must be >= 1, got {args.total_episodes}")
+    try:
+        planner = MPPI(MPPIConfig(temperature=args.temperature, num_samples=args.num_samples,
+                                  speed_min=args.env.speed_min, speed_max=args.env.speed_max,
+                                  steer_max=args.env.steer_max,
+                                  collision_margin=args.env.collision_margin), seed=args.seed)
+        env = envs.make(args.env, residual=False, real=args.real, real_car=args.real_car,
+                        render_mode="rgb_array" if args.capture_video else None)
+    except (ValueError, envs.RealCarUnavailable) as e:
+        sys.exit(f"error: {e}")
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    run_name = f"{envs.env_id(args.real)}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.capture_video:
+        env = envs.record_video(env, f"runs/{run_name}/videos")
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", envs.hparams_table(args))
+    obs, info = env.reset(seed=args.seed)
+    global_step, collisions, start = 0, 0, time.time()
+    try:
+        for episode in range(1, args.total_episodes + 1):
+            ep_return, ep_len, speed_sum = 0.0, 0, 0.0
+            while True:
+                r = env.unwrapped.reading
+                action = planner.solve(r.scan, r.speed, r.steering)
+                obs, reward, terminated, truncated, info = env.step(action)
+                global_step += 1
+                ep_return += reward
+                ep_len += 1
+                speed_sum += info["speed"]
+                if terminated or truncated:
+                    break
+            collisions += int(terminated)
+            sps = global_step / (time.time() - start)
+            writer.add_scalar("charts/episodic_return", ep_return, global_step)
+            writer.add_scalar("charts/episodic_length", ep_len, global_step)
+            writer.add_scalar("charts/collisions", collisions, global_step)
+            writer.add_scalar("charts/mean_speed", speed_sum / ep_len, global_step)
+            writer.add_scalar("charts/episode", episode, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            obs, info = env.reset()
+            writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
+            left = (args.total_episodes - episode) * ep_len / max(sps, 1e-9)
+            print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
+                  f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
+                  f"ETA {left / 60:.1f} min", flush=True)
+    except KeyboardInterrupt:
+        print("interrupted: stopping the car", file=sys.stderr)
+    finally:
+        env.close()
+        writer.close()
+
+
+if __name__ == "__main__":
+    main()
