@@ -15,7 +15,6 @@ One control step, as ``step(a)`` runs it:
 """
 from __future__ import annotations
 
-import math
 import warnings
 from collections import deque
 from dataclasses import dataclass
@@ -165,6 +164,7 @@ class ResetFreeEnv(gym.Env):
                     reset_steps += 1
                     clear = 0 if self.collision else clear + 1
         self.episode_steps = 0
+        self.episode_path = []
         info = {"reset_steps": reset_steps, "reset_timeout": timeout,
                 "collision": self.collision, "base_action": self.base_action.copy(),
                 "speed": self.reading.speed, **self.car.info()}
@@ -193,12 +193,16 @@ class ResetFreeEnv(gym.Env):
         self.episode_steps += 1
         terminated = self.collision
         truncated = (not terminated) and self.episode_steps >= self.cfg.max_episode_steps
-        if terminated or truncated:
-            self.car.hold()
         info = {"collision": self.collision, "speed": v, "base_action": base.copy(),
                 "applied_action": np.asarray(applied, dtype=np.float64).copy(),
                 "override": override, "nonfinite_actions": self.nonfinite_actions,
                 "next_base_action": self.base_action.copy(), **self.car.info()}
+        if "pose" in info:
+            self.episode_path.append(info["pose"])
+        if terminated or truncated:
+            self.car.hold()
+            if self.episode_path:  # the driven path (x, y, yaw) of the episode, for figures
+                info["episode_path"] = np.asarray(self.episode_path, dtype=np.float32)
         return self._obs(), float(reward), terminated, truncated, info
 
     def render(self):
