@@ -1,0 +1,654 @@
+"""PPO (Schulman et al. 2017) for the reset-free racing car, CleanRL style, in one file.
+
+The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.py:
+- Episodes are never cut: a rollout collects WHOLE episodes until it holds at least
+  --num-steps transitions, then the learner updates while the car is paused (the paper's
+  schedule). A truncated episode (500 steps) bootstraps from V(final next obs), taken before the
+  reset; a terminated one (collision) does not.
+- The policy acts in a normalised box [-1, 1]^2 that is mapped affinely onto the env's action
+  space: a_env = centre + half * a. Without --residual that is the full command
+  [-1, 3] m/s x [-0.4189, 0.4189] rad (an untrained policy, mean 0, asks for 1 m/s straight);
+  with --residual it is the residual box [-2, 2] x [-0.4189, 0.4189] (mean 0 = the base action,
+  Eq. 4). Actions are sampled from the Gaussian unclipped; the env clips what it applies.
+- Budget in episodes (--total-episodes); learning-rate annealing follows the episode fraction.
+- Observation / reward normaliser statistics live in the checkpoint and are restored by
+  --resume and --eval-checkpoint (evaluation uses the saved observation normaliser, frozen).
+- --num-envs N steps N simulated cars (separate env instances) in a Python loop; --real allows 1.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.distributions.normal import Normal
+
+import envs
+
+ALGO = "ppo"
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (env i of --num-envs is seeded seed + i)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """use CUDA (an error if it is not available)"""
+    total_episodes: int = 200
+    """episodes to run (the paper's budget)"""
+    residual: bool = False
+    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 4)"""
+    real: bool = False
+    """drive the physical car instead of the simulator"""
+    capture_video: bool = False
+    """record videos of the (first) simulated car (runs/{run_name}/videos)"""
+    save_model: bool = True
+    """write runs/{run_name}/checkpoint.pt after every episode"""
+    resume: str | None = None
+    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers)"""
+    eval_checkpoint: str | None = None
+    """evaluate this checkpoint's policy deterministically (no learning) and exit"""
+    eval_episodes: int = 10
+    """episodes of --eval-checkpoint"""
+    threads: int = 1
+    """torch CPU threads (torch.set_num_threads; 0 = torch's default)"""
+    env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
+    """the environment"""
+    real_car: envs.RealCarConfig = field(default_factory=envs.RealCarConfig)
+    """the real car's devices (with --real)"""
+
+    # Algorithm specific arguments
+    num_envs: int = 1
+    """simulated cars stepped side by side (the paper's setting: 1; --real allows only 1)"""
+    num_steps: int = 2048
+    """a rollout collects whole episodes until it holds at least this many transitions"""
+    learning_rate: float = 3e-4
+    """Adam learning rate"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0 over the episode budget (CleanRL's default)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """lambda of generalised advantage estimation"""
+    minibatch_size: int = 64
+    """transitions per minibatch (the PPO paper's 64; the rollout is split into
+    rollout // minibatch_size minibatches)"""
+    update_epochs: int = 10
+    """epochs over the rollout per update"""
+    norm_adv: bool = True
+    """normalise the advantages per minibatch"""
+    clip_coef: float = 0.2
+    """surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """clip the value loss as CleanRL does (value moves at most clip_coef from the old value)"""
+    ent_coef: float = 0.0
+    """entropy bonus coefficient"""
+    vf_coef: float = 0.5
+    """value loss coefficient"""
+    max_grad_norm: float = 0.5
+    """global gradient-norm clip"""
+    target_kl: float | None = None
+    """stop an update's epochs early once the approximate KL exceeds this (None: never)"""
+    norm_obs: bool = True
+    """normalise observations by a running mean / variance (clipped to +-10)"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (clipped to +-10)"""
+    hidden_dim: int = 64
+    """width of the two tanh hidden layers of actor and critic"""
+
+
+def obs_dim_of(cfg: envs.EnvConfig) -> int:
+    """The env's observation size (Eq. 1): L steps x (5 readings + beams + base action (2))."""
+    return cfg.history * (5 + cfg.num_beams + 2)
+
+
+ACT_DIM = 2  # [speed, steering]
+
+
+class RunningMeanStd:
+    """Running mean / variance (parallel algorithm), as gymnasium's normalisation wrappers."""
+
+    def __init__(self, shape=()):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        self.count = 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64).reshape((-1,) + self.mean.shape)
+        b_mean, b_var, b_count = x.mean(0), x.var(0), x.shape[0]
+        delta, total = b_mean - self.mean, self.count + b_count
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / total
+        self.mean, self.var, self.count = self.mean + delta * b_count / total, m2 / total, total
+
+    def state_dict(self) -> dict:
+        return {"mean": torch.as_tensor(self.mean), "var": torch.as_tensor(self.var),
+                "count": float(self.count)}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mean, self.var = d["mean"].numpy().astype(np.float64), d["var"].numpy().astype(np.float64)
+        self.count = float(d["count"])
+
+
+class ObsNormalizer:
+    """(obs - mean) / sqrt(var + eps), clipped; the identity when disabled."""
+
+    def __init__(self, dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
+        self.rms, self.enabled, self.clip, self.eps = RunningMeanStd((dim,)), enabled, clip, eps
+
+    def __call__(self, obs: np.ndarray, update: bool) -> np.ndarray:
+        if not self.enabled:
+            return np.asarray(obs, np.float32)
+        if update:
+            self.rms.update(obs)
+        z = (obs - self.rms.mean) / np.sqrt(self.rms.var + self.eps)
+        return np.clip(z, -self.clip, self.clip).astype(np.float32)
+
+
+class RewardScaler:
+    """Divides rewards by the running std of each car's discounted return (gymnasium's
+    NormalizeReward); the discounted return restarts with every episode."""
+
+    def __init__(self, num_envs: int, gamma: float, enabled: bool, clip: float = 10.0,
+                 eps: float = 1e-8):
+        self.rms, self.enabled, self.gamma, self.clip, self.eps = RunningMeanStd(), enabled, gamma, clip, eps
+        self.ret = np.zeros(num_envs)
+
+    def __call__(self, i: int, reward: float, done: bool) -> float:
+        if not self.enabled:
+            return reward
+        self.ret[i] = self.ret[i] * self.gamma + reward
+        self.rms.update(self.ret[i : i + 1])
+        if done:
+            self.ret[i] = 0.0
+        return float(np.clip(reward / np.sqrt(self.rms.var + self.eps), -self.clip, self.clip))
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    """64-64 tanh critic and Gaussian actor with a state-independent log std, acting in the
+    normalised box [-1, 1]^act_dim (see the module docstring for the mapping to the env)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64):
+        super().__init__()
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, 1), std=1.0),
+        )
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, act_dim), std=0.01),
+        )
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, x):
+        return self.critic(x)
+
+    def get_action_and_value(self, x, action=None):
+        action_mean = self.actor_mean(x)
+        action_std = torch.exp(self.actor_logstd.expand_as(action_mean))
+        probs = Normal(action_mean, action_std)
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+
+# ---------------------------------------------------------------------------------------------
+# checkpoints (weights_only-safe: tensors, numbers, strings, lists, dicts)
+# ---------------------------------------------------------------------------------------------
+def rng_state() -> dict:
+    np_state = np.random.get_state(legacy=False)
+    return {"random": random.getstate(), "torch": torch.get_rng_state(),
+            "numpy": {"key": torch.as_tensor(np_state["state"]["key"].astype(np.int64)),
+                      "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
+                      "gauss": float(np_state["gauss"])}}
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate((s["random"][0], tuple(s["random"][1]), s["random"][2]))
+    torch.set_rng_state(s["torch"].cpu())
+    n = s["numpy"]
+    np.random.set_state({"bit_generator": "MT19937", "has_gauss": n["has_gauss"], "gauss": n["gauss"],
+                         "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]}})
+
+
+def dataclass_from(cls, d: dict):
+    """Rebuild a (nested) config dataclass from a checkpoint's dict, ignoring unknown keys."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            if isinstance(v, dict) and dataclasses.is_dataclass(f.default_factory):
+                v = dataclass_from(f.default_factory, v)  # the nested --env / --real-car
+            kw[f.name] = v
+    return cls(**kw)
+
+
+def load_checkpoint(path: str, device) -> dict:
+    """Load one of this script's checkpoints; raise ValueError (one line) for anything else."""
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # not a torch file, truncated, foreign pickle...
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or "algo" not in ckpt:
+        raise ValueError(f"{path} is not a checkpoint of this repo's scripts")
+    if ckpt["algo"] != ALGO:
+        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not {ALGO}")
+    missing = {"agent", "optimizer", "obs_rms", "return_rms", "args", "obs_dim", "act_dim"} - set(ckpt)
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}")
+    return ckpt
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    tmp = f"{path}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash mid-write keeps the previous checkpoint
+
+
+def buffer_to_torch(rollout: list[dict]) -> list[dict]:
+    return [{k: (torch.as_tensor(v) if isinstance(v, np.ndarray) else v) for k, v in ep.items()}
+            for ep in rollout]
+
+
+def buffer_from_torch(rollout: list[dict]) -> list[dict]:
+    return [{k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in ep.items()}
+            for ep in rollout]
+
+
+# ---------------------------------------------------------------------------------------------
+# the update
+# ---------------------------------------------------------------------------------------------
+def gae(rollout: list[dict], gamma: float, lam: float):
+    """Advantages and returns of whole episodes. The step after an episode's last one is
+    V(final obs) for a truncation and 0 for a collision (ep["bootstrap"])."""
+    advs, rets = [], []
+    for ep in rollout:
+        r, v = ep["rewards"].astype(np.float64), ep["values"].astype(np.float64)
+        next_v = np.append(v[1:], ep["bootstrap"])
+        delta = r + gamma * next_v - v
+        adv, last = np.zeros_like(r), 0.0
+        for t in reversed(range(len(r))):
+            last = delta[t] + gamma * lam * last
+            adv[t] = last
+        advs.append(adv)
+        rets.append(adv + v)
+    return np.concatenate(advs), np.concatenate(rets)
+
+
+def ppo_update(agent, optimizer, rollout, args, device) -> dict:
+    b_obs = torch.as_tensor(np.concatenate([ep["obs"] for ep in rollout]), device=device)
+    b_actions = torch.as_tensor(np.concatenate([ep["actions"] for ep in rollout]), device=device)
+    b_logprobs = torch.as_tensor(np.concatenate([ep["logprobs"] for ep in rollout]), device=device)
+    b_values = torch.as_tensor(np.concatenate([ep["values"] for ep in rollout]), device=device)
+    adv, ret = gae(rollout, args.gamma, args.gae_lambda)
+    b_advantages = torch.as_tensor(adv, dtype=torch.float32, device=device)
+    b_returns = torch.as_tensor(ret, dtype=torch.float32, device=device)
+    batch = b_obs.shape[0]
+    num_mb = max(1, batch // args.minibatch_size)
+    clipfracs, approx_kl, old_approx_kl = [], torch.zeros(()), torch.zeros(())
+    pg_loss = v_loss = entropy_loss = torch.zeros(())
+    for epoch in range(args.update_epochs):
+        for mb_inds in np.array_split(np.random.permutation(batch), num_mb):
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
+            logratio = newlogprob - b_logprobs[mb_inds]
+            ratio = logratio.exp()
+            with torch.no_grad():
+                old_approx_kl = (-logratio).mean()
+                approx_kl = ((ratio - 1) - logratio).mean()
+                clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+            mb_adv = b_advantages[mb_inds]
+            if args.norm_adv and len(mb_inds) > 1:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            # clipped surrogate objective
+            pg_loss = torch.max(-mb_adv * ratio,
+                                -mb_adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+            newvalue = newvalue.view(-1)
+            if args.clip_vloss:
+                v_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds],
+                                                            -args.clip_coef, args.clip_coef)
+                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_returns[mb_inds]) ** 2).mean()
+            else:
+                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+            entropy_loss = entropy.mean()
+            loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+        if args.target_kl is not None and approx_kl > args.target_kl:
+            break
+    y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+    var_y = np.var(y_true)
+    explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+    return {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item(),
+            "old_approx_kl": old_approx_kl.item(), "approx_kl": approx_kl.item(),
+            "clipfrac": float(np.mean(clipfracs)), "explained_variance": float(explained_var),
+            "batch_size": batch, "std": float(agent.actor_logstd.exp().mean().item())}
+
+
+# ---------------------------------------------------------------------------------------------
+# the script
+# ---------------------------------------------------------------------------------------------
+def validate(args: Args) -> None:
+    """Refuse settings that make no sense, with one line, before any env or device is built."""
+    for name in ("total_episodes", "eval_episodes", "num_envs", "num_steps", "minibatch_size",
+                 "update_epochs", "hidden_dim"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("learning_rate", "clip_coef", "max_grad_norm"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    for name in ("gamma", "gae_lambda"):
+        v = getattr(args, name)
+        if not (0.0 <= v <= 1.0):
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {v}")
+    for name in ("ent_coef", "vf_coef"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+    if args.target_kl is not None and not args.target_kl > 0:
+        raise ValueError(f"--target-kl must be > 0, got {args.target_kl}")
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0, got {args.threads}")
+    if args.real and args.num_envs != 1:
+        raise ValueError(f"--real drives the one physical car: --num-envs must be 1, got {args.num_envs}")
+    if args.resume and args.eval_checkpoint:
+        raise ValueError("--resume and --eval-checkpoint exclude each other")
+    if args.cuda and not torch.cuda.is_available():
+        raise ValueError("--cuda was given but CUDA is not available")
+    args.env.validate()
+
+
+def check_dims(ckpt: dict, args: Args, path: str) -> None:
+    if (ckpt["obs_dim"], ckpt["act_dim"]) != (obs_dim_of(args.env), ACT_DIM):
+        raise ValueError(f"{path} has observation/action size {ckpt['obs_dim']}/{ckpt['act_dim']}, "
+                         f"the env has {obs_dim_of(args.env)}/{ACT_DIM} (check --env.history, "
+                         f"--env.num-beams)")
+
+
+def make_envs(args: Args) -> list:
+    out = []
+    for i in range(args.num_envs):
+        video = args.capture_video and i == 0
+        env = envs.make(args.env, residual=args.residual, real=args.real, real_car=args.real_car,
+                        render_mode="rgb_array" if video else None)
+        out.append(env)
+    return out
+
+
+def action_map(env):
+    """centre and half width of the env's action box: a_env = centre + half * a."""
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    return (high + low) / 2, (high - low) / 2
+
+
+def evaluate(args: Args, device) -> None:
+    ckpt = load_checkpoint(args.eval_checkpoint, device)
+    saved = dataclass_from(Args, ckpt["args"])
+    if saved.residual != args.residual:
+        print(f"note: the checkpoint was trained with residual={saved.residual}; evaluating so",
+              flush=True)
+        args.residual = saved.residual
+    check_dims(ckpt, args, args.eval_checkpoint)
+    agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], saved.hidden_dim).to(device)
+    agent.load_state_dict(ckpt["agent"])
+    normalize = ObsNormalizer(ckpt["obs_dim"], saved.norm_obs)
+    normalize.rms.load_state_dict(ckpt["obs_rms"])  # frozen: update=False below
+    args.num_envs = 1
+    env = make_envs(args)[0]
+    run_name = f"{ckpt['run_name']}_eval"
+    if args.capture_video:
+        env = envs.record_video(env, f"runs/{run_name}/videos")
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", envs.hparams_table(args))
+    centre, half = action_map(env)
+    returns, collisions = [], 0
+    obs, _ = env.reset(seed=args.seed)
+    try:
+        for k in range(1, args.eval_episodes + 1):
+            ep_return, ep_len = 0.0, 0
+            while True:
+                with torch.no_grad():
+                    x = torch.as_tensor(normalize(obs, update=False), device=device)[None]
+                    a = agent.actor_mean(x)[0].cpu().numpy()  # deterministic: the mean
+                obs, reward, terminated, truncated, info = env.step(centre + half * a)
+                ep_return += reward
+                ep_len += 1
+                if terminated or truncated:
+                    break
+            collisions += int(terminated)
+            returns.append(ep_return)
+            writer.add_scalar("eval/episodic_return", ep_return, k)
+            writer.add_scalar("eval/episodic_length", ep_len, k)
+            print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} length {ep_len} "
+                  f"collisions {collisions}", flush=True)
+            if k < args.eval_episodes:
+                obs, _ = env.reset()
+    except KeyboardInterrupt:
+        print("interrupted: stopping the car", file=sys.stderr)
+    finally:
+        env.close()
+        writer.close()
+    if returns:
+        print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
+              f"collisions {collisions}", flush=True)
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    try:
+        validate(args)
+        device = torch.device("cuda" if args.cuda else "cpu")
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        if args.eval_checkpoint:
+            random.seed(args.seed)
+            np.random.seed(args.seed)
+            torch.manual_seed(args.seed)
+            return evaluate(args, device)
+        ckpt = None
+        if args.resume:
+            ckpt = load_checkpoint(args.resume, device)
+            # the run's own settings come from the checkpoint; only these follow the command line
+            keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
+                                                   "capture_video", "resume")}
+            args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            check_dims(ckpt, args, args.resume)
+            if ckpt["episode"] >= args.total_episodes:
+                raise ValueError(f"{args.resume} already holds {ckpt['episode']} episodes; raise "
+                                 f"--total-episodes to continue")
+        # seeding (restored below on --resume)
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        cars = make_envs(args)
+    except (ValueError, envs.RealCarUnavailable) as e:
+        sys.exit(f"error: {e}")
+
+    obs_dim = obs_dim_of(args.env)
+    assert cars[0].observation_space.shape == (obs_dim,)
+    agent = Agent(obs_dim, ACT_DIM, args.hidden_dim).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    normalize = ObsNormalizer(obs_dim, args.norm_obs)
+    scale_reward = RewardScaler(args.num_envs, args.gamma, args.norm_reward)
+    rollout: list[dict] = []  # whole episodes collected since the last update
+    global_step, episode, collisions, updates = 0, 0, 0, 0
+    run_name = f"{envs.env_id(args.real)}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        normalize.rms.load_state_dict(ckpt["obs_rms"])
+        scale_reward.rms.load_state_dict(ckpt["return_rms"])
+        rollout = buffer_from_torch(ckpt["rollout"])
+        global_step, episode = ckpt["global_step"], ckpt["episode"]
+        collisions, updates, run_name = ckpt["collisions"], ckpt["updates"], ckpt["run_name"]
+        set_rng_state(ckpt["rng"])
+        print(f"resuming {run_name} at episode {episode}, step {global_step} "
+              f"({sum(len(ep['rewards']) for ep in rollout)} rollout steps kept)", flush=True)
+    run_dir = f"runs/{run_name}"
+    os.makedirs(f"{run_dir}/paths", exist_ok=True)
+    ckpt_path = f"{run_dir}/checkpoint.pt"
+    if args.capture_video:
+        cars[0] = envs.record_video(cars[0], f"{run_dir}/videos")
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(run_dir)
+    if ckpt is None:
+        writer.add_text("hyperparameters", envs.hparams_table(args))
+
+    def checkpoint() -> None:
+        if not args.save_model:
+            return
+        save_checkpoint(ckpt_path, {
+            "algo": ALGO, "obs_dim": obs_dim, "act_dim": ACT_DIM, "args": dataclasses.asdict(args),
+            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
+            "obs_rms": normalize.rms.state_dict(), "return_rms": scale_reward.rms.state_dict(),
+            "rollout": buffer_to_torch(rollout), "global_step": global_step, "episode": episode,
+            "collisions": collisions, "updates": updates, "run_name": run_name, "rng": rng_state()})
+
+    maps = [action_map(env) for env in cars]
+    obs = [None] * args.num_envs
+    running = [True] * args.num_envs  # False: episode over, paused until the update
+
+    def new_episode(i: int, first_obs) -> None:
+        obs[i] = normalize(first_obs, update=True)
+        ep[i] = {"obs": [], "actions": [], "logprobs": [], "values": [], "rewards": [],
+                 "return": 0.0, "speed": 0.0}
+
+    ep: list = [None] * args.num_envs
+    start, start_step, ep_lengths = time.time(), global_step, []
+    in_update, interrupted = False, False
+    try:
+        for i, env in enumerate(cars):
+            first, _ = env.reset(seed=args.seed + i)
+            new_episode(i, first)
+        if sum(len(r["rewards"]) for r in rollout) >= args.num_steps:
+            running = [False] * args.num_envs  # resumed with a full rollout: update first
+        while episode < args.total_episodes:
+            active = [i for i in range(args.num_envs) if running[i]]
+            if not active:
+                # every car holds a finished episode: update while paused, then reset-free resets
+                in_update = True
+                t0 = time.time()
+                if args.anneal_lr:
+                    optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - episode / args.total_episodes)
+                stats = ppo_update(agent, optimizer, rollout, args, device)
+                updates += 1
+                rollout = []
+                in_update = False
+                update_seconds = time.time() - t0
+                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+                writer.add_scalar("charts/update_seconds", update_seconds, global_step)
+                writer.add_scalar("charts/updates", updates, global_step)
+                for k, v in stats.items():
+                    writer.add_scalar(f"losses/{k}", v, global_step)
+                for i, env in enumerate(cars):
+                    first, info = env.reset()
+                    writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
+                    new_episode(i, first)
+                    running[i] = True
+                checkpoint()
+                continue
+            # one control step of every running car, one batched policy call
+            x = torch.as_tensor(np.stack([obs[i] for i in active]), device=device)
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(x)
+            action, logprob, value = action.cpu().numpy(), logprob.cpu().numpy(), value.cpu().numpy()
+            for j, i in enumerate(active):
+                centre, half = maps[i]
+                next_raw, reward, terminated, truncated, info = cars[i].step(centre + half * action[j])
+                global_step += 1
+                e = ep[i]
+                e["obs"].append(obs[i])
+                e["actions"].append(action[j])
+                e["logprobs"].append(logprob[j])
+                e["values"].append(value[j, 0])
+                e["rewards"].append(scale_reward(i, reward, terminated or truncated))
+                e["return"] += reward
+                e["speed"] += info["speed"]
+                next_obs = normalize(next_raw, update=True)
+                if not (terminated or truncated):
+                    obs[i] = next_obs
+                    continue
+                # the episode is over: a truncation bootstraps from V(final obs), a collision not
+                bootstrap = 0.0
+                if truncated and not terminated:
+                    with torch.no_grad():
+                        bootstrap = agent.get_value(torch.as_tensor(next_obs, device=device)[None]).item()
+                length = len(e["rewards"])
+                rollout.append({"obs": np.stack(e["obs"]), "actions": np.stack(e["actions"]),
+                                "logprobs": np.asarray(e["logprobs"], np.float32),
+                                "values": np.asarray(e["values"], np.float32),
+                                "rewards": np.asarray(e["rewards"], np.float32),
+                                "bootstrap": float(bootstrap), "terminated": bool(terminated)})
+                episode += 1
+                collisions += int(terminated)
+                ep_lengths.append(length)
+                sps = (global_step - start_step) / max(time.time() - start, 1e-9)
+                writer.add_scalar("charts/episodic_return", e["return"], global_step)
+                writer.add_scalar("charts/episodic_length", length, global_step)
+                writer.add_scalar("charts/collisions", collisions, global_step)
+                writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
+                writer.add_scalar("charts/episode", episode, global_step)
+                writer.add_scalar("charts/SPS", sps, global_step)
+                if "episode_path" in info:
+                    np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
+                left = (args.total_episodes - episode) * np.mean(ep_lengths) / max(sps, 1e-9)
+                print(f"episode {episode}/{args.total_episodes} return {e['return']:.2f} "
+                      f"length {length} collisions {collisions} SPS {sps:.0f} "
+                      f"ETA {left / 60:.1f} min", flush=True)
+                ep[i] = None
+                if episode >= args.total_episodes:
+                    checkpoint()
+                    break
+                if sum(len(r["rewards"]) for r in rollout) >= args.num_steps:
+                    running[i] = False  # pause until the others finish and the update is done
+                else:
+                    writer.add_scalar("charts/update_seconds", 0.0, global_step)
+                    first, info = cars[i].reset()
+                    writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
+                    new_episode(i, first)
+                checkpoint()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for env in cars:
+            env.close()  # stops the car
+        if interrupted and not in_update:
+            checkpoint()  # unfinished episodes are dropped; the rollout keeps whole ones
+        writer.close()
+    if interrupted:
+        where = (f"checkpoint {ckpt_path} kept from the last finished episode" if in_update
+                 else f"saved {ckpt_path}") if args.save_model else "nothing saved (--no-save-model)"
+        print(f"interrupted at episode {episode}: car stopped, {where}; continue with "
+              f"--resume {ckpt_path}", file=sys.stderr)
+        sys.exit(130)
+    print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
+          f"{updates} updates in {(time.time() - start) / 60:.1f} min", flush=True)
+
+
+if __name__ == "__main__":
+    main()
