@@ -1,0 +1,236 @@
+"""End-to-end runs of ppo.py with a tiny budget (20-step episodes, 30-step rollouts), plus the
+pieces that can be checked exactly (GAE with bootstrapping, the action mapping)."""
+from __future__ import annotations
+
+import glob
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+import envs  # noqa: E402
+import ppo  # noqa: E402
+
+TINY = ["--env.max-episode-steps", "20", "--num-steps", "30", "--minibatch-size", "16",
+        "--update-epochs", "2", "--threads", "1"]
+
+
+def run(cwd, *args, timeout=120):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    return subprocess.run([sys.executable, os.path.join(REPO, "ppo.py"), *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def lengths(stdout: str) -> list[int]:
+    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout, re.M)]
+
+
+def load(path):
+    return torch.load(path, weights_only=True)
+
+
+def fresh_init(seed=1):
+    """The script seeds random/numpy/torch, builds the envs (numpy only), then the Agent;
+    with --threads 1 (orthogonal init differs in the last bits between thread counts)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    init = ppo.Agent(ppo.obs_dim_of(envs.EnvConfig()), ppo.ACT_DIM).state_dict()
+    torch.set_num_threads(threads)
+    return init
+
+
+def scalars(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """4 episodes, rollouts of >= 30 steps: at least one update."""
+    cwd = tmp_path_factory.mktemp("train")
+    p = run(cwd, "--total-episodes", "4", *TINY)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
+    return cwd, run_dir, p.stdout
+
+
+def test_training_updates_between_whole_episodes(trained):
+    cwd, run_dir, out = trained
+    ck = load(os.path.join(run_dir, "checkpoint.pt"))
+    lens = lengths(out)
+    assert len(lens) == 4 and ck["episode"] == 4 and ck["global_step"] == sum(lens)
+    assert ck["algo"] == "ppo" and (ck["obs_dim"], ck["act_dim"]) == (75, 2)
+    assert ck["updates"] >= 1
+    init = fresh_init()
+    changed = [k for k in init if not torch.equal(init[k], ck["agent"][k])]
+    assert "actor_logstd" in changed and any(k.startswith("critic") for k in changed)
+    # every update's batch is a run of whole consecutive episodes holding >= num_steps
+    batches = [int(v) for _, v in scalars(run_dir, "losses/batch_size")]
+    assert len(batches) == ck["updates"]
+    sums, acc = [], 0
+    for n in lens:
+        acc += n
+        if batches[len(sums):] and acc == batches[len(sums)]:
+            sums.append(acc)
+            acc = 0
+    assert sums == batches and all(b >= 30 for b in batches)
+    # the kept rollout holds the episodes since the last update, whole
+    kept = [len(ep["rewards"]) for ep in ck["rollout"]]
+    assert kept == (lens[len(lens) - len(kept):] if kept else [])
+    # observation normaliser: one first observation per episode plus one per step
+    assert ck["obs_rms"]["count"] == pytest.approx(4 + sum(lens), abs=1e-3)
+    assert ck["return_rms"]["count"] == pytest.approx(sum(lens), abs=1e-3)
+    for tag in ("charts/episodic_return", "charts/collisions", "charts/mean_speed",
+                "charts/reset_steps", "charts/SPS", "charts/update_seconds", "losses/value_loss",
+                "losses/policy_loss", "losses/approx_kl"):
+        assert scalars(run_dir, tag), tag
+    assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4
+
+
+def test_gae_bootstraps_only_truncated_episodes():
+    def ep(boot):
+        return {"rewards": np.array([1.0, 1.0]), "values": np.array([0.0, 0.0]), "bootstrap": boot}
+    adv, ret = ppo.gae([ep(2.0), ep(0.0)], gamma=0.5, lam=1.0)
+    # truncated: deltas [1, 1 + 0.5 * 2]; collision: deltas [1, 1]; episodes do not leak
+    np.testing.assert_allclose(adv, [2.0, 2.0, 1.5, 1.0])
+    np.testing.assert_allclose(ret, adv)
+
+
+def test_action_mapping_covers_the_env_box():
+    for residual, centre in ((False, [1.0, 0.0]), (True, [0.0, 0.0])):
+        env = envs.make(envs.EnvConfig(), residual=residual)
+        c, h = ppo.action_map(env)
+        np.testing.assert_allclose(c, centre, atol=1e-6)
+        np.testing.assert_allclose(h, [2.0, 0.4189], atol=1e-6)
+        np.testing.assert_allclose(c - h, env.action_space.low, atol=1e-6)
+        np.testing.assert_allclose(c + h, env.action_space.high, atol=1e-6)
+
+
+def test_resume_continues_counters_rollout_and_normalisers(tmp_path):
+    p = run(tmp_path, "--total-episodes", "1", *TINY, "--num-steps", "100000")
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
+    path = os.path.join(run_dir, "checkpoint.pt")
+    first = load(path)
+    # no update yet: the parameters are still the initial ones (this also checks fresh_init)
+    assert first["updates"] == 0
+    assert all(torch.equal(v, first["agent"][k]) for k, v in fresh_init().items())
+    p2 = run(tmp_path, "--resume", path, "--total-episodes", "3")
+    assert p2.returncode == 0, p2.stderr
+    assert "resuming" in p2.stdout
+    assert glob.glob(str(tmp_path / "runs" / "*")) == [run_dir]  # same run folder
+    ck = load(path)
+    lens = lengths(p.stdout) + lengths(p2.stdout)
+    assert re.search(r"^episode 2/3", p2.stdout, re.M)
+    assert ck["episode"] == 3 and ck["global_step"] == sum(lens)
+    assert ck["args"]["num_steps"] == 100000  # hyperparameters come from the checkpoint
+    assert [len(e["rewards"]) for e in ck["rollout"]] == lens
+    for k in ("obs", "actions", "logprobs", "rewards"):
+        assert torch.equal(ck["rollout"][0][k], first["rollout"][0][k])
+    assert ck["obs_rms"]["count"] == pytest.approx(3 + sum(lens), abs=1e-3)
+    # a truncation (20 steps) bootstraps from V(final obs), a collision does not
+    kinds = set()
+    for ep in ck["rollout"]:
+        kinds.add(ep["terminated"])
+        if ep["terminated"]:
+            assert ep["bootstrap"] == 0.0
+        else:
+            assert len(ep["rewards"]) == 20 and ep["bootstrap"] != 0.0
+    assert False in kinds  # seed 1 has a truncated episode among these three
+    # nothing left to do: a clear error
+    p3 = run(tmp_path, "--resume", path, "--total-episodes", "3")
+    assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")
+    assert "raise --total-episodes" in p3.stderr
+
+
+def test_eval_uses_the_saved_obs_normaliser(trained, tmp_path):
+    _, run_dir, _ = trained
+    path = os.path.join(run_dir, "checkpoint.pt")
+    before = open(path, "rb").read()
+
+    def mean_return(ckpt):
+        p = run(tmp_path, "--eval-checkpoint", ckpt, "--eval-episodes", "2",
+                "--env.max-episode-steps", "20")
+        assert p.returncode == 0, p.stderr
+        assert len(re.findall(r"^eval episode \d/2 return", p.stdout, re.M)) == 2
+        return float(re.search(r"eval mean return (-?[\d.]+)", p.stdout).group(1))
+
+    a, b = mean_return(path), mean_return(path)
+    assert a == b  # deterministic policy, seeded env
+    assert open(path, "rb").read() == before  # evaluation learns nothing, writes nothing
+    assert glob.glob(str(tmp_path / "runs" / f"{os.path.basename(run_dir)}_eval" / "events.*"))
+    ck = load(path)
+    ck["obs_rms"]["mean"] = ck["obs_rms"]["mean"] + 3.0  # other statistics: other actions
+    torch.save(ck, tmp_path / "shifted.pt")
+    assert mean_return(str(tmp_path / "shifted.pt")) != a
+
+
+def test_residual_with_two_cars(tmp_path):
+    p = run(tmp_path, "--residual", "--num-envs", "2", "--total-episodes", "5", *TINY)
+    assert p.returncode == 0, p.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["episode"] == 5 and ck["updates"] >= 1 and ck["args"]["residual"]
+    assert ck["global_step"] >= sum(lengths(p.stdout))  # the unfinished episode is dropped
+
+
+def test_ctrl_c_saves_and_stops(tmp_path):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "ppo.py"), "--total-episodes",
+                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("episode 2/"):
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "interrupted" in err and "--resume" in err
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    assert load(path)["episode"] >= 2
+
+
+def test_bad_input_gives_one_line(tmp_path):
+    torch.save({"algo": "sac", "obs_dim": 75, "act_dim": 2}, tmp_path / "sac.pt")
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    cases = [
+        (["--total-episodes", "0"], "--total-episodes must be >= 1"),
+        (["--num-envs", "0"], "--num-envs must be >= 1"),
+        (["--real", "--num-envs", "2"], "--num-envs must be 1"),
+        (["--real"], "--real is not available"),
+        (["--resume", "missing.pt"], "does not exist"),
+        (["--eval-checkpoint", "sac.pt"], "sac checkpoint, not ppo"),
+        (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
+        (["--env.mu", "-1"], "EnvConfig.mu must be > 0"),
+        (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+    ]
+    env = {**os.environ, "PYTHONPATH": REPO}
+    procs = [subprocess.Popen([sys.executable, os.path.join(REPO, "ppo.py"), *a], cwd=tmp_path,
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for a, _ in cases]
+    for (a, msg), proc in zip(cases, procs):
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode != 0, a
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and msg in lines[0], (a, err)
+    assert not os.path.exists(tmp_path / "runs")  # nothing was started
+
+
+def test_checkpoint_of_another_size_is_refused(trained, tmp_path):
+    path = os.path.join(trained[1], "checkpoint.pt")
+    p = run(tmp_path, "--eval-checkpoint", path, "--env.history", "2")
+    assert p.returncode != 0
+    assert p.stderr.strip().startswith("error:") and "observation/action size 75/2" in p.stderr
