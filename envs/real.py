@@ -1,28 +1,133 @@
 """The real car behind the same Car interface as the simulator (envs.mdp.Car).
 
-Placeholder until the hardware drivers land (issue: the real car): ``RealCarConfig`` holds the
-device settings that every script nests as ``--real-car.*``; building the car raises
-``RealCarUnavailable`` with a clear message.
+``RealCarConfig`` holds the device settings that every script nests as ``--real-car.*``;
+``make_real_car`` validates them and connects (``hardware.car.RealCar``). Device trouble
+raises ``RealCarUnavailable`` (or its subclasses ``hardware.CarFault`` mid-run), which the
+scripts turn into one clear line. Defaults are the F1TENTH stack's.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
+from hardware import CarFault, DeviceLost, RealCarUnavailable, SensorFault
 
-class RealCarUnavailable(RuntimeError):
-    """The real car cannot be driven (no driver, no device)."""
+__all__ = ["RealCarConfig", "RealCarUnavailable", "CarFault", "DeviceLost", "SensorFault",
+           "make_real_car"]
 
 
 @dataclass
 class RealCarConfig:
+    # --- devices ---
     port: str = "/dev/ttyACM0"
-    """VESC serial port"""
+    """VESC serial port (USB CDC, VID 0483 PID 5740)"""
+    baud: int = 115200
+    """VESC serial baud rate (nominal for USB CDC)"""
     lidar_host: str = "192.168.0.10"
     """Hokuyo UST-20LX address"""
     lidar_port: int = 10940
     """Hokuyo UST-20LX TCP port"""
+    # --- conversions (F1TENTH defaults) ---
+    speed_to_erpm_gain: float = 4614.0
+    """ERPM = gain * speed (m/s) + offset; a negative gain reverses the motor direction"""
+    speed_to_erpm_offset: float = 0.0
+    """ERPM at zero speed"""
+    odometry_sign: float = 1.0
+    """+1 or -1: speed = sign * (ERPM - offset) / gain (depends on the motor wiring; the stock
+    F1TENTH node uses -1)"""
+    steering_to_servo_gain: float = -1.2135
+    """servo = gain * steering (rad) + offset"""
+    steering_to_servo_offset: float = 0.5304
+    """servo position at zero steering"""
+    servo_min: float = 0.15
+    """lowest servo position sent"""
+    servo_max: float = 0.85
+    """highest servo position sent"""
+    # --- safety limits ---
+    speed_limit: float = 3.0
+    """commands are clamped to this forward speed, m/s (the paper's 3.0 m/s)"""
+    reverse_speed_limit: float = 1.0
+    """commands are clamped to this reverse speed, m/s"""
+    steering_limit: float = 0.4189
+    """commands are clamped to +-this steering angle, rad"""
+    erpm_limit: float = 23250.0
+    """commands are clamped to +-this ERPM"""
+    brake_current: float = 20.0
+    """brake current, A, sent by every stop, the watchdog and while holding"""
+    watchdog_periods: float = 1.5
+    """the watchdog brakes once no fresh command came for this many 20 ms control periods"""
+    scan_timeout: float = 0.1
+    """s: an older newest LiDAR scan stops the car (the UST-20LX scans every 25 ms)"""
+    sensor_timeout: float = 0.1
+    """s: older VESC values / IMU data stop the car"""
+    max_crc_errors: int = 5
+    """this many VESC frames in a row with a bad CRC stop the car"""
+    imu_frozen_ticks: int = 50
+    """IMU data identical bit for bit for this many ticks means a dead IMU (0 = no check)"""
+    # --- sensors ---
+    imu: bool = True
+    """yaw rate and accelerations from the VESC's IMU (firmware 6+); --real-car.no-imu:
+    yaw rate v tan(steering) / wheelbase, accelerations from the speed"""
+    wheelbase: float = 0.33
+    """m, for the yaw rate without the IMU"""
+    yaw_rate_sign: float = 1.0
+    """+1 or -1: how the IMU's z axis is mounted (counter-clockwise must read positive)"""
+    accel_x_sign: float = 1.0
+    """+1 or -1: IMU x axis (forward must read positive)"""
+    accel_y_sign: float = 1.0
+    """+1 or -1: IMU y axis (left must read positive)"""
+    lidar_upside_down: bool = False
+    """the LiDAR is mounted upside down (its scan runs clockwise)"""
+    connect_timeout: float = 2.0
+    """s to wait for each device to answer when connecting"""
+    stop_timeout: float = 1.5
+    """s: on close, brake until the wheels stop, at most this long"""
+
+    def validate(self) -> "RealCarConfig":
+        """Refuse settings that make no sense, naming the flag."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"--real-car.{_flag(f.name)} must be finite, got {v}")
+        for name in ("baud", "speed_limit", "erpm_limit", "steering_limit", "brake_current",
+                     "watchdog_periods", "scan_timeout", "sensor_timeout", "max_crc_errors",
+                     "connect_timeout", "wheelbase"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"--real-car.{_flag(name)} must be > 0, got "
+                                 f"{getattr(self, name)}")
+        for name in ("reverse_speed_limit", "imu_frozen_ticks", "stop_timeout"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--real-car.{_flag(name)} must be >= 0, got "
+                                 f"{getattr(self, name)}")
+        for name in ("odometry_sign", "yaw_rate_sign", "accel_x_sign", "accel_y_sign"):
+            if getattr(self, name) not in (1.0, -1.0):
+                raise ValueError(f"--real-car.{_flag(name)} must be 1 or -1, got "
+                                 f"{getattr(self, name)}")
+        for name in ("speed_to_erpm_gain", "steering_to_servo_gain"):
+            if getattr(self, name) == 0:
+                raise ValueError(f"--real-car.{_flag(name)} must not be 0")
+        if not 0.0 <= self.servo_min < self.servo_max <= 1.0:
+            raise ValueError(f"--real-car.servo-min ({self.servo_min}) and --real-car.servo-max "
+                             f"({self.servo_max}) must satisfy 0 <= min < max <= 1")
+        if self.watchdog_periods > 1.75:
+            raise ValueError(f"--real-car.watchdog-periods must be <= 1.75 (so that the brake "
+                             f"lands within 2 control periods), got {self.watchdog_periods}")
+        if not 0 < self.lidar_port < 65536:
+            raise ValueError(f"--real-car.lidar-port must be 1..65535, got {self.lidar_port}")
+        if not self.port or not self.lidar_host:
+            raise ValueError("--real-car.port and --real-car.lidar-host must not be empty")
+        return self
 
 
-def make_real_car(cfg, env_cfg):
-    raise RealCarUnavailable("--real is not available yet: the hardware drivers (hardware/) "
-                             "have not landed; run in the simulator (drop --real)")
+def _flag(name: str) -> str:
+    return name.replace("_", "-")
+
+
+def make_real_car(cfg: RealCarConfig | None, env_cfg=None):
+    """Validate the settings and connect to the car (braked; nothing moves before a step).
+    ValueError for a bad setting, RealCarUnavailable when a device does not answer."""
+    cfg = (cfg or RealCarConfig()).validate()
+    from hardware.car import RealCar
+    car = RealCar(cfg)
+    car.connect()
+    return car

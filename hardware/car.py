@@ -1,0 +1,360 @@
+"""The real car: the 20 ms control loop, the watchdog thread, the command clamps and a stop on
+every exit path, over the VESC (serial) and the UST-20LX (TCP). Same interface as the
+simulated car (envs.mdp.Car): start / step / hold / resume / close / info.
+
+One tick: ``step`` clamps and sends the command at once, sleeps until 3 ms before the tick,
+asks the VESC for values and IMU data, and returns the reading at the tick (the newest scan,
+the wheel speed, the IMU). Safety does not depend on the learner:
+- a watchdog thread brakes once no fresh command came for ``watchdog_periods`` (1.5) control
+  periods, and keeps braking every period (the firmware's own timeout only coasts, after 1 s);
+  while the learner updates between episodes (``hold``) that is what holds the car still;
+- a stale scan, stale or frozen IMU / VESC data, CRC failures or a lost device brake at once
+  and raise a ``CarFault`` (a ``RealCarUnavailable``) at the next step;
+- ``close`` brakes until the wheels stop; it runs on a normal end, on an exception (the
+  scripts close the env in ``finally``), at interpreter exit (atexit) and on SIGTERM, whose
+  handler raises ``Terminated`` (a KeyboardInterrupt, so the scripts' Ctrl-C path saves and
+  closes). A lost VESC cannot be told anything: its firmware timeout coasts it after 1 s.
+"""
+from __future__ import annotations
+
+import atexit
+import math
+import signal
+import threading
+import time
+
+import numpy as np
+
+from envs.mdp import Reading
+
+from . import CarFault, DeviceLost, RealCarUnavailable, SensorFault, hokuyo, vesc
+
+CONTROL_PERIOD = 0.02   # s, the paper's control period
+REQUEST_LEAD = 0.003    # s before the tick: request VESC values and IMU data
+REPLY_GRACE = 0.004     # s after the tick: wait at most this long for late replies
+G = 9.81
+SENSORS = (vesc.GET_VALUES, vesc.GET_IMU_DATA)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: handled like Ctrl-C (save, stop the car, exit)."""
+
+
+class RealCar:
+    """The physical car. ``cfg`` is an ``envs.RealCarConfig`` (validated)."""
+
+    def __init__(self, cfg, period: float = CONTROL_PERIOD):
+        self.cfg, self.period = cfg, period
+        self.vesc: vesc.VescSerial | None = None
+        self.lidar: hokuyo.HokuyoClient | None = None
+        self.connected = self._closed = False
+        self._error: CarFault | None = None
+        self._cmd_lock = threading.RLock()
+        self._last_cmd = -math.inf     # time.monotonic() of the last drive command
+        self._holding = True
+        self._wake = threading.Event()
+        self._stop_watchdog = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self._old_sigterm = None
+        self._t0 = time.monotonic()
+        self._tick = self._t0
+        self._steering = 0.0
+        self._imu_seq, self._imu_same, self._imu_prev = -1, 0, None
+        self._prev_speed = 0.0
+        # loop statistics
+        self.ticks = self.overruns = self.watchdog_trips = self.nonfinite_commands = 0
+        self._jitter_sum = self._jitter_max = 0.0
+        self._scan_age = math.nan
+
+    # --- connection ---
+    def connect(self) -> None:
+        if self.connected:
+            return
+        if self._closed:
+            raise RealCarUnavailable("the real car was closed; build a new env")
+        cfg = self.cfg
+        try:
+            self.vesc = vesc.VescSerial(cfg.port, cfg.baud, on_error=self._device_error)
+            self.fw = self.vesc.request(vesc.fw_version(), vesc.FW_VERSION, cfg.connect_timeout)
+            if self.fw is None:
+                raise RealCarUnavailable(f"no VESC answers on {cfg.port} (no FW_VERSION reply "
+                                         f"within {cfg.connect_timeout} s): is it powered and "
+                                         f"is this its port?")
+            self._stop_watchdog.clear()
+            self._watchdog = threading.Thread(target=self._watchdog_loop, name="car-watchdog",
+                                              daemon=True)
+            self._watchdog.start()  # from now on the VESC is fed brake commands
+            self.lidar = hokuyo.HokuyoClient(cfg.lidar_host, cfg.lidar_port,
+                                             timeout=cfg.connect_timeout,
+                                             on_error=self._device_error).connect()
+            if not self.lidar.wait_scan(0, cfg.connect_timeout):
+                raise RealCarUnavailable(f"the LiDAR at {cfg.lidar_host}:{cfg.lidar_port} "
+                                         f"accepted MD but sent no scan within "
+                                         f"{cfg.connect_timeout} s")
+            seq = self.vesc.seq
+            self._request_sensors()
+            if not self.vesc.wait(SENSORS if cfg.imu else SENSORS[:1], seq,
+                                  cfg.connect_timeout):
+                what = "GET_IMU_DATA (firmware 6+ with an IMU; else --real-car.no-imu)" \
+                    if self.vesc.latest(vesc.GET_VALUES) else "GET_VALUES"
+                raise RealCarUnavailable(f"the VESC on {cfg.port} does not answer {what}")
+        except RealCarUnavailable:
+            self._shutdown()
+            raise
+        self.connected = True
+        atexit.register(self.close)
+        if threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+                self._old_sigterm = signal.signal(signal.SIGTERM, self._on_sigterm)
+
+    def _on_sigterm(self, signum, frame):
+        # no I/O and no locks in a signal handler (the main thread may hold them): mark the
+        # command stale so that the watchdog thread brakes at its next check, then unwind
+        self._holding = True
+        self._last_cmd = -math.inf
+        raise Terminated("SIGTERM received: stopping the car")
+
+    # --- the Car interface ---
+    def start(self, seed: int | None = None) -> Reading:
+        """Connect (if not yet) and return a fresh reading; the car stays braked."""
+        self.connect()
+        self._raise_fault()
+        self._hold_now()
+        return self._fresh_reading()
+
+    def step(self, speed: float, steering: float) -> Reading:
+        """Send the (clamped) command now, return the reading at the next 20 ms tick."""
+        self._raise_fault()
+        cmd = self._clamp(speed, steering)
+        if cmd is None:  # NaN/inf never reaches the motor: brake for this period
+            self.nonfinite_commands += 1
+            self._hold_now()
+        else:
+            self._drive(*cmd)
+        return self._next_tick()
+
+    def hold(self) -> None:
+        """Episode over: brake and keep braking (the watchdog) while the learner updates."""
+        self._hold_now()
+
+    def resume(self) -> Reading:
+        self._raise_fault()
+        return self._fresh_reading()
+
+    def close(self) -> None:
+        """Brake until the wheels stop (at most stop_timeout), then disconnect. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.connected and self.vesc is not None and self.vesc.error is None:
+                self._hold_now()
+                deadline = time.monotonic() + self.cfg.stop_timeout
+                while time.monotonic() < deadline:
+                    got = self.vesc.request(vesc.get_values(), vesc.GET_VALUES, self.period)
+                    if got is not None and abs(self._speed(got.rpm)) < 0.05:
+                        break
+                    if self.vesc.error is not None:
+                        break
+                    time.sleep(self.period)
+        except (CarFault, RealCarUnavailable):
+            pass
+        finally:
+            self._shutdown()
+
+    def info(self) -> dict:
+        n = max(self.ticks, 1)
+        return {"loop_jitter_ms": 1e3 * self._jitter_sum / n,
+                "loop_jitter_max_ms": 1e3 * self._jitter_max, "loop_overruns": self.overruns,
+                "watchdog_trips": self.watchdog_trips, "scan_age_ms": 1e3 * self._scan_age,
+                "vesc_crc_errors": self.vesc.decoder.crc_errors if self.vesc else 0,
+                "lidar_errors": self.lidar.errors if self.lidar else 0}
+
+    # --- commands ---
+    def _clamp(self, speed: float, steering: float):
+        """(ERPM, servo, steering applied) within the configured limits, or None."""
+        if not (math.isfinite(speed) and math.isfinite(steering)):
+            return None
+        c = self.cfg
+        v = min(max(speed, -c.reverse_speed_limit), c.speed_limit)
+        erpm = vesc.speed_to_erpm(v, c.speed_to_erpm_gain, c.speed_to_erpm_offset)
+        erpm = min(max(erpm, -c.erpm_limit), c.erpm_limit)
+        d = min(max(steering, -c.steering_limit), c.steering_limit)
+        servo = vesc.steering_to_servo(d, c.steering_to_servo_gain, c.steering_to_servo_offset)
+        servo = min(max(servo, c.servo_min), c.servo_max)
+        return erpm, servo, vesc.servo_to_steering(servo, c.steering_to_servo_gain,
+                                                   c.steering_to_servo_offset)
+
+    def _drive(self, erpm: float, servo: float, steering: float) -> None:
+        try:
+            with self._cmd_lock:
+                self.vesc.send(vesc.set_servo_pos(servo) + vesc.set_rpm(erpm))
+                self._last_cmd = time.monotonic()
+                self._holding = False
+                self._steering = steering
+        except CarFault as e:
+            self._fault(e)
+
+    def _brake(self) -> None:
+        """Best effort: a lost VESC has already been reported."""
+        try:
+            self.vesc.send(vesc.set_current_brake(self.cfg.brake_current))
+        except (CarFault, AttributeError):
+            pass
+
+    def _hold_now(self) -> None:
+        with self._cmd_lock:
+            self._holding = True
+            self._last_cmd = -math.inf
+            self._brake()
+        self._wake.set()
+
+    def _watchdog_loop(self) -> None:
+        timeout = self.cfg.watchdog_periods * self.period
+        while not self._stop_watchdog.is_set():
+            with self._cmd_lock:
+                age = time.monotonic() - self._last_cmd
+                if age >= timeout:
+                    if not self._holding:  # the learner stalled mid-episode
+                        self.watchdog_trips += 1
+                        self._holding = True
+                    self._brake()
+            wait = self.period if age >= timeout else timeout - age
+            self._wake.wait(wait)
+            self._wake.clear()
+
+    # --- readings ---
+    def _request_sensors(self) -> None:
+        frames = vesc.get_values() + (vesc.get_imu_data(0x01FF) if self.cfg.imu else b"")
+        try:
+            self.vesc.send(frames)
+        except CarFault as e:
+            self._fault(e)
+
+    def _next_tick(self) -> Reading:
+        now = time.monotonic()
+        deadline = self._tick + self.period
+        if now > deadline - REQUEST_LEAD:  # the learner missed this tick: take the next one
+            self.overruns += 1
+            deadline = self._tick + self.period * math.ceil((now + REQUEST_LEAD - self._tick)
+                                                            / self.period)
+        _sleep_until(deadline - REQUEST_LEAD)
+        seq = self.vesc.seq
+        self._request_sensors()
+        self.vesc.wait(SENSORS if self.cfg.imu else SENSORS[:1], seq,
+                       deadline + REPLY_GRACE - time.monotonic())
+        _sleep_until(deadline)
+        t = time.monotonic()
+        jitter = t - deadline
+        self.ticks += 1
+        self._jitter_sum += jitter
+        self._jitter_max = max(self._jitter_max, jitter)
+        self._tick = deadline
+        return self._read(t)
+
+    def _fresh_reading(self) -> Reading:
+        """After a connect or a pause: wait for new VESC data and a new scan."""
+        c = self.cfg
+        seq = self.vesc.seq
+        self._request_sensors()
+        self.vesc.wait(SENSORS if c.imu else SENSORS[:1], seq, c.sensor_timeout)
+        latest = self.lidar.latest()
+        self.lidar.wait_scan(latest[2] if latest else 0, c.scan_timeout)
+        t = time.monotonic()
+        self._tick = t
+        self._imu_same = 0
+        return self._read(t)
+
+    def _speed(self, erpm: float) -> float:
+        c = self.cfg
+        return vesc.erpm_to_speed(erpm, c.speed_to_erpm_gain, c.speed_to_erpm_offset,
+                                  c.odometry_sign)
+
+    def _read(self, t: float) -> Reading:
+        c = self.cfg
+        self._raise_fault()
+        got = self.lidar.latest()
+        self._scan_age = t - got[1] if got else math.inf
+        if self._scan_age > c.scan_timeout:
+            self._fault(SensorFault(f"stale LiDAR scan: the newest is "
+                                    f"{1e3 * self._scan_age:.0f} ms old (limit "
+                                    f"{1e3 * c.scan_timeout:.0f} ms)"))
+        if self.vesc.decoder.consecutive_crc_errors >= c.max_crc_errors:
+            self._fault(SensorFault(f"{self.vesc.decoder.consecutive_crc_errors} VESC frames "
+                                    f"in a row failed their CRC on {c.port}"))
+        values = self._fresh(vesc.GET_VALUES, t, "VESC values (GET_VALUES)")
+        speed = self._speed(values.rpm)
+        if c.imu:
+            imu, seq = self._fresh(vesc.GET_IMU_DATA, t, "IMU data (dead IMU?)", True)
+            sample = (imu.acc_x, imu.acc_y, imu.acc_z, imu.gyro_x, imu.gyro_y, imu.gyro_z)
+            if not all(math.isfinite(x) for x in sample):
+                self._fault(SensorFault(f"dead IMU: non-finite IMU data {sample}"))
+            if seq != self._imu_seq:
+                self._imu_same = self._imu_same + 1 if sample == self._imu_prev else 0
+                self._imu_seq, self._imu_prev = seq, sample
+            if c.imu_frozen_ticks and self._imu_same >= c.imu_frozen_ticks:
+                self._fault(SensorFault(f"dead IMU: identical IMU data for {self._imu_same} "
+                                        f"readings"))
+            yaw_rate = c.yaw_rate_sign * math.radians(imu.gyro_z)
+            ax, ay = c.accel_x_sign * imu.acc_x * G, c.accel_y_sign * imu.acc_y * G
+        else:  # the stock odometry's rule, and the accelerations it implies
+            yaw_rate = speed * math.tan(self._steering) / c.wheelbase
+            ax, ay = (speed - self._prev_speed) / self.period, speed * yaw_rate
+        self._prev_speed = speed
+        scan = np.array(got[0][::-1] if c.lidar_upside_down else got[0], dtype=np.float64)
+        return Reading(speed=speed, steering=self._steering, yaw_rate=yaw_rate, accel_x=ax,
+                       accel_y=ay, scan=scan, stamp=t - self._t0)
+
+    def _fresh(self, reply_id: int, t: float, what: str, with_seq: bool = False):
+        got = self.vesc.latest(reply_id)
+        age = t - got[1] if got else math.inf
+        if age > self.cfg.sensor_timeout:
+            self._fault(SensorFault(f"no fresh {what} from the VESC on {self.cfg.port} for "
+                                    f"{'ever' if got is None else f'{1e3 * age:.0f} ms'}"))
+        return (got[0], got[2]) if with_seq else got[0]
+
+    # --- faults and shutdown ---
+    def _device_error(self, err: CarFault) -> None:
+        """Called from a reader thread: a device is lost. Brake now, raise at the next step."""
+        if self._error is None:
+            self._error = err
+        self._hold_now()
+
+    def _fault(self, err: CarFault):
+        if self._error is None:
+            self._error = err
+        self._hold_now()
+        raise self._error
+
+    def _raise_fault(self) -> None:
+        if self._error is not None:
+            self._hold_now()
+            raise self._error
+
+    def _shutdown(self) -> None:
+        """Stop the watchdog, send a last brake, QT the LiDAR, close the ports."""
+        self._stop_watchdog.set()
+        self._wake.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=1.0)
+        if self.vesc is not None:
+            self._brake()
+            self.vesc.close()
+        if self.lidar is not None:
+            self.lidar.close()
+        atexit.unregister(self.close)
+        if self._old_sigterm is not None:
+            try:
+                signal.signal(signal.SIGTERM, self._old_sigterm)
+            except ValueError:  # not in the main thread
+                pass
+            self._old_sigterm = None
+        self.connected = False
+        self._closed = True
+
+
+def _sleep_until(t: float) -> None:
+    d = t - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+
