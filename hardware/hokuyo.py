@@ -265,7 +265,10 @@ class HokuyoClient:
                     return reply
             if time.monotonic() > deadline:
                 raise ScipError(f"no reply to {cmd.decode()} within {timeout or self.timeout} s")
-            data = self.sock.recv(65536)
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                raise ScipError(f"no reply to {cmd.decode()} within {self.timeout} s") from None
             if not data:
                 raise ConnectionError(f"connection closed while waiting for {cmd.decode()}")
             pending = self._framer.feed(data)
