@@ -1,0 +1,281 @@
+"""The real car (hardware/car.py) against the emulated VESC and UST-20LX, in real time: the
+20 ms loop, clamps, the watchdog's brake latency, hold/resume, stop on close and on SIGTERM,
+and every bad-data / lost-device path stopping the car with a clear error."""
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+import envs
+from hardware import CarFault, DeviceLost, RealCarUnavailable, SensorFault
+from hardware.emulate import Emulators
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PERIOD = 0.02
+
+
+def config(emu, **kw):
+    # staleness limits of 250 ms instead of 100: this machine is shared and loaded, and the
+    # emulators run in the test's own process
+    kw = {"scan_timeout": 0.25, "sensor_timeout": 0.25, **kw}
+    return envs.RealCarConfig(port=emu.vesc.port, lidar_host="127.0.0.1",
+                              lidar_port=emu.ust.port, **kw)
+
+
+@pytest.fixture
+def rig(request):
+    kw = getattr(request, "param", {})
+    emu = Emulators(layout=kw.pop("layout", 74))
+    car = envs.real.make_real_car(config(emu, **kw), envs.EnvConfig())
+    yield emu, car
+    car.close()
+    emu.close()
+
+
+def brakes_after(emu, t):
+    return [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
+
+
+def test_start_never_moves_and_the_watchdog_keeps_the_vesc_fed(rig):
+    emu, car = rig
+    r = car.start(0)
+    t0 = time.monotonic()
+    time.sleep(0.3)
+    assert emu.vesc.commands({"SET_RPM"}) == []
+    gaps = np.diff(brakes_after(emu, t0))
+    assert len(gaps) >= 10 and gaps.max() < 2 * PERIOD  # a brake every control period
+    assert r.speed == 0.0 and emu.car.speed == 0.0 and not emu.car.timed_out
+    assert r.scan.shape == (1081,) and 0.5 < np.nanmin(r.scan) < 1.5
+
+
+def test_steps_run_at_20ms_and_read_the_simulated_car(rig):
+    emu, car = rig
+    car.start(0)
+    t0 = time.monotonic()
+    readings = [car.step(1.0, 0.3) for _ in range(40)]
+    elapsed = time.monotonic() - t0
+    assert elapsed == pytest.approx(40 * PERIOD, rel=0.1)
+    r = readings[-1]
+    # wheel speed from ERPM, yaw rate from the IMU gyro (counter-clockwise positive)
+    assert r.speed == pytest.approx(emu.car.speed, abs=0.1) and r.speed > 0.7
+    assert r.yaw_rate == pytest.approx(emu.car.sim.state[5], abs=0.3) and r.yaw_rate > 0.5
+    assert r.steering == pytest.approx(0.3, abs=1e-3)
+    assert np.diff([x.stamp for x in readings]) == pytest.approx(PERIOD, abs=0.006)
+    rpm = emu.vesc.commands({"SET_RPM"})
+    assert len(rpm) == 40 and all(v == 4614 for _, _, v in rpm)
+    info = car.info()
+    assert info["loop_overruns"] <= 2 and info["loop_jitter_ms"] < 5
+    assert info["watchdog_trips"] == 0
+
+
+def test_commands_are_clamped_and_nan_brakes(rig):
+    emu, car = rig
+    car.start(0)
+    r = car.step(10.0, 1.0)
+    (_, _, erpm), = emu.vesc.commands({"SET_RPM"})
+    (_, _, servo), = emu.vesc.commands({"SET_SERVO_POS"})
+    assert erpm == round(3.0 * 4614) and servo == 0.15  # 3 m/s; servo clamp
+    assert r.steering == pytest.approx((0.15 - 0.5304) / -1.2135, abs=1e-3)
+    car.step(-10.0, -1.0)
+    assert emu.vesc.commands({"SET_RPM"})[-1][2] == -4614  # reverse limit 1 m/s
+    assert emu.vesc.commands({"SET_SERVO_POS"})[-1][2] == 0.85
+    t = time.monotonic()
+    car.step(math.nan, 0.0)
+    assert len(emu.vesc.commands({"SET_RPM"})) == 2 and brakes_after(emu, t)
+    assert car.nonfinite_commands == 1
+
+
+def test_watchdog_brakes_within_two_control_periods_when_the_learner_stalls(rig):
+    emu, car = rig
+    car.start(0)
+    latencies = []
+    for _ in range(5):
+        for _ in range(5):
+            car.step(1.0, 0.0)
+        time.sleep(0.15)  # the learner stalls
+        last_rpm = emu.vesc.commands({"SET_RPM"})[-1][0]
+        brakes = brakes_after(emu, last_rpm)
+        latencies.append(brakes[0] - last_rpm)
+        assert np.diff(brakes).max() < 2 * PERIOD  # and keeps braking every period
+    print(f"watchdog brake latency after the last command: "
+          f"{1e3 * min(latencies):.1f}-{1e3 * max(latencies):.1f} ms")
+    assert max(latencies) < 2 * PERIOD
+    assert min(latencies) >= 1.5 * PERIOD - 0.001  # not before the configured 1.5 periods
+    assert car.info()["watchdog_trips"] == 5 and car.info()["loop_overruns"] >= 4
+
+
+def test_hold_brakes_to_a_standstill_and_resume_reads_afresh(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(20):
+        car.step(1.5, 0.0)
+    assert emu.car.speed > 1.0
+    car.hold()
+    time.sleep(0.5)
+    assert emu.car.speed == pytest.approx(0.0, abs=0.01) and not emu.car.timed_out
+    r = car.resume()
+    assert r.speed == 0.0
+    assert car.step(1.0, 0.0).speed >= 0.0 and emu.vesc.commands({"SET_RPM"})[-1][2] == 4614
+
+
+def test_close_brakes_until_the_wheels_stop(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(20):
+        car.step(2.0, 0.0)
+    assert emu.car.speed > 1.5
+    car.close()
+    assert abs(emu.car.speed) < 0.06
+    assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
+    car.close()  # idempotent
+    assert b"QT" == list(emu.ust.commands)[-1]
+
+
+@pytest.mark.parametrize("rig", [{"layout": 73}], indirect=True)
+def test_old_firmware_values_layout(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(15):
+        r = car.step(1.0, 0.0)
+    assert r.speed > 0.5
+
+
+def _drive_until_fault(car, steps=100):
+    t = time.monotonic()
+    with pytest.raises(CarFault) as e:
+        for _ in range(steps):
+            car.step(1.0, 0.0)
+    return e.value, time.monotonic() - t
+
+
+@pytest.mark.parametrize("fault, kind, text", [
+    ("kill_lidar", (SensorFault, DeviceLost), "LiDAR"),
+    ("stall_lidar", SensorFault, "stale LiDAR scan"),
+    ("corrupt_vesc", SensorFault, "failed their CRC"),
+    ("mute_vesc", SensorFault, "no fresh VESC values"),
+    ("freeze_imu", SensorFault, "dead IMU"),
+])
+def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, text):
+    emu = Emulators()
+    car = envs.real.make_real_car(config(emu, imu_frozen_ticks=10, stop_timeout=0.3), envs.EnvConfig())
+    try:
+        car.start(0)
+        for _ in range(25):
+            car.step(1.5, 0.0)
+        t = time.monotonic()
+        {"kill_lidar": emu.ust.kill, "stall_lidar": lambda: setattr(emu.ust, "stall", True),
+         "corrupt_vesc": lambda: setattr(emu.vesc, "corrupt_next", 10 ** 6),
+         "mute_vesc": lambda: setattr(emu.vesc, "mute", True),
+         "freeze_imu": lambda: setattr(emu.vesc, "freeze_imu", True)}[fault]()
+        err, took = _drive_until_fault(car)
+        assert isinstance(err, kind) and text in str(err), str(err)
+        assert isinstance(err, envs.RealCarUnavailable)  # what the scripts catch
+        assert took < 0.5
+        time.sleep(0.05)  # let the emulator log what arrived
+        brakes = brakes_after(emu, t)
+        assert brakes and brakes[0] - t < took + 0.05
+        time.sleep(0.3)
+        assert emu.car.speed == pytest.approx(0.0, abs=0.05)  # stopped, not coasting
+        with pytest.raises(CarFault):  # and it stays stopped
+            car.step(1.0, 0.0)
+    finally:
+        car.close()
+        emu.close()
+
+
+def test_an_unplugged_vesc_is_a_lost_device():
+    emu = Emulators()
+    car = envs.real.make_real_car(config(emu), envs.EnvConfig())
+    try:
+        car.start(0)
+        for _ in range(10):
+            car.step(1.0, 0.0)
+        emu.vesc.unplug()
+        err, took = _drive_until_fault(car)
+        assert isinstance(err, DeviceLost) and "VESC" in str(err) and took < 0.2
+    finally:
+        car.close()
+        emu.close()
+
+
+def test_connecting_to_missing_or_silent_devices_gives_clear_errors(tmp_path):
+    with pytest.raises(RealCarUnavailable, match="cannot open the VESC serial port"):
+        envs.real.make_real_car(envs.RealCarConfig(port=str(tmp_path / "ttyACM9")), None)
+    master, slave = os.openpty()  # a serial port where nothing answers
+    try:
+        t = time.monotonic()
+        with pytest.raises(RealCarUnavailable, match="no VESC answers"):
+            envs.real.make_real_car(envs.RealCarConfig(port=os.ttyname(slave),
+                                                       connect_timeout=0.3), None)
+        assert time.monotonic() - t < 1.0
+    finally:
+        os.close(master)
+        os.close(slave)
+    emu = Emulators()
+    try:
+        emu.ust.kill()
+        with pytest.raises(RealCarUnavailable, match="no UST-20LX"):
+            envs.real.make_real_car(config(emu, connect_timeout=0.3), None)
+        assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
+    finally:
+        emu.close()
+    with pytest.raises(ValueError, match="--real-car.servo-min"):
+        envs.RealCarConfig(servo_min=0.9).validate()
+    with pytest.raises(ValueError, match="--real-car.odometry-sign"):
+        envs.RealCarConfig(odometry_sign=0.5).validate()
+
+
+DRIVER = textwrap.dedent("""
+    import sys, time
+    import envs
+    cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
+                             scan_timeout=0.25, sensor_timeout=0.25)
+    car = envs.real.make_real_car(cfg, envs.EnvConfig())
+    car.start(0)
+    print("driving", flush=True)
+    try:
+        while True:
+            car.step(1.5, 0.1)
+            if sys.argv[3] == "raise" and car.ticks == 30:
+                raise RuntimeError("the learner crashed")
+    except KeyboardInterrupt as e:
+        print(f"interrupted: {e}", flush=True)
+        car.close()
+""")
+
+
+@pytest.mark.parametrize("how", ["sigterm", "raise"])
+def test_sigterm_and_an_unhandled_exception_stop_the_car(how, tmp_path):
+    emu = Emulators()
+    try:
+        script = tmp_path / "driver.py"
+        script.write_text(DRIVER)
+        proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
+                                 how], cwd=tmp_path, env={**os.environ, "PYTHONPATH": ROOT},
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "driving"
+        time.sleep(0.4)
+        moving = emu.car.speed
+        t = time.monotonic()
+        if how == "sigterm":
+            proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+        assert moving > 0.3
+        brakes = brakes_after(emu, t if how == "sigterm" else 0)
+        assert brakes, err
+        if how == "sigterm":
+            assert "interrupted: SIGTERM received" in out and proc.returncode == 0, err
+            assert brakes[0] - t < 2 * PERIOD
+        else:
+            assert "the learner crashed" in err and proc.returncode == 1  # atexit stopped it
+        time.sleep(0.2)
+        assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
+        assert abs(emu.car.speed) < 0.06
+    finally:
+        emu.close()
