@@ -1,0 +1,1022 @@
+"""TD-MPC2 (Hansen, Su & Wang, ICLR 2024) for the reset-free racing car, in one file.
+
+The paper's model-based learner. Read top to bottom: Args and the official model presets, the
+helpers (symlog, two-hot, SimNorm, layers), the world model, the agent (update and latent MPPI
+planning with a deadline), the replay buffer of whole episodes, checkpoints, and the loop.
+Defaults are the official ones (5M preset, 101 bins, horizon 3, 512 samples, 6 iterations...).
+
+Differences from the official code, all forced by this task or made for the CPU:
+- Schedule as in the paper: no gradient step while the car drives. The first episodes use
+  uniform random actions until --seed-steps (2500) steps are collected; after that episode one
+  burst of updates (as many as steps collected), then after every episode as many updates as it
+  had steps (update-to-data ratio 1, as the official one update per env step).
+- Episodic mode (the official termination head) is on: a collision is a termination (no
+  bootstrap, planning stops adding reward after a predicted termination); a time-limit
+  truncation is not (its last observation is stored and bootstrapped from).
+- The Q ensemble is one module of stacked weights evaluated by one batched matmul per layer;
+  where only the two random heads are used (TD target, policy loss, planning) only those two are
+  computed (the same numbers: the other heads' outputs are discarded by the official code).
+- --plan-deadline-ms: the MPPI iterations stop when the next one would exceed the budget
+  (per-iteration time measured online); an action is always returned, at worst the policy
+  prior's. --real uses it by default (15 ms of the 20 ms control period).
+- Actions live in [-1, 1]^2 and are mapped affinely onto the env's box (a_env = centre + half*a):
+  the full command [-1, 3] m/s x [-0.4189, 0.4189] rad, or the residual box with --residual
+  (a = 0: the base action, Eq. 4).
+
+  python tdmpc2.py                                     # 5M preset, simulated car
+  python tdmpc2.py --model-size 1 --plan-deadline-ms 15
+  python tdmpc2.py --eval-checkpoint runs/<run>/checkpoint.pt
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+import envs
+
+ALGO = "tdmpc2"
+
+# official presets: model size (M parameters) -> encoder/MLP/latent widths, encoder depth, Qs
+MODEL_SIZES = {
+    1: dict(enc_dim=256, mlp_dim=384, latent_dim=128, num_enc_layers=2, num_q=2),
+    5: dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
+    19: dict(enc_dim=1024, mlp_dim=1024, latent_dim=768, num_enc_layers=3, num_q=5),
+    48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
+    317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
+}
+REAL_DEADLINE_MS = 15.0  # --real's default planning budget: fits the 20 ms control period
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """use CUDA (an error if it is not available)"""
+    total_episodes: int = 200
+    """episodes to run (the paper's budget)"""
+    residual: bool = False
+    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 4)"""
+    real: bool = False
+    """drive the physical car instead of the simulator (plans with --plan-deadline-ms 15 unless
+    given)"""
+    capture_video: bool = False
+    """record videos of the simulated car (runs/{run_name}/videos)"""
+    save_model: bool = True
+    """write runs/{run_name}/checkpoint.pt after every episode"""
+    resume: str | None = None
+    """continue the run of this checkpoint (same run folder, counters, replay buffer)"""
+    eval_checkpoint: str | None = None
+    """evaluate this checkpoint's planner deterministically (no noise, no learning) and exit"""
+    eval_episodes: int = 10
+    """episodes of --eval-checkpoint"""
+    threads: int = 1
+    """torch CPU threads (torch.set_num_threads; 0 = torch's default)"""
+    env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
+    """the environment"""
+    real_car: envs.RealCarConfig = field(default_factory=envs.RealCarConfig)
+    """the real car's devices (with --real)"""
+
+    # Algorithm specific arguments
+    model_size: int = 5
+    """official preset: 1, 5, 19, 48 or 317 (M parameters); the five fields below override it"""
+    enc_dim: int | None = None
+    """encoder hidden width (None: the preset's)"""
+    mlp_dim: int | None = None
+    """hidden width of dynamics, reward, termination, policy and Q networks (None: the preset's)"""
+    latent_dim: int | None = None
+    """latent state size, a multiple of --simnorm-dim (None: the preset's)"""
+    num_enc_layers: int | None = None
+    """encoder layers (None: the preset's)"""
+    num_q: int | None = None
+    """Q-functions in the ensemble, >= 2 (None: the preset's)"""
+    simnorm_dim: int = 8
+    """SimNorm group size: the latent is split into groups of this many, each a softmax"""
+    dropout: float = 0.01
+    """dropout after the first layer of every Q-function"""
+    num_bins: int = 101
+    """bins of the discrete regression of reward and value (two-hot over symlog values)"""
+    vmin: float = -10.0
+    """lowest bin, in symlog space"""
+    vmax: float = 10.0
+    """highest bin, in symlog space"""
+    log_std_min: float = -10.0
+    """policy prior: lowest log std"""
+    log_std_max: float = 2.0
+    """policy prior: highest log std"""
+    entropy_coef: float = 1e-4
+    """policy prior: entropy bonus coefficient"""
+    batch_size: int = 256
+    """sub-trajectories per update"""
+    buffer_size: int = 1_000_000
+    """replay capacity in steps (oldest whole episodes are dropped beyond it)"""
+    lr: float = 3e-4
+    """Adam learning rate of the world model and the policy prior"""
+    enc_lr_scale: float = 0.3
+    """the encoder learns at lr * enc_lr_scale"""
+    grad_clip_norm: float = 20.0
+    """gradient-norm clip of the world model and of the policy prior"""
+    tau: float = 0.01
+    """Polyak rate of the target Q-functions and of the policy loss's Q scale"""
+    rho: float = 0.5
+    """temporal weight: the loss of rollout step t is weighted by rho^t"""
+    consistency_coef: float = 20.0
+    """weight of the latent consistency loss"""
+    reward_coef: float = 0.1
+    """weight of the reward loss"""
+    value_coef: float = 0.1
+    """weight of the value loss"""
+    termination_coef: float = 1.0
+    """weight of the termination loss"""
+    discount: float | None = None
+    """discount factor (None: the official rule from the episode length, 0.99 at 500 steps)"""
+    seed_steps: int | None = None
+    """random warm-up steps before the first update (None: max(1000, 5 * episode length))"""
+    horizon: int = 3
+    """planning horizon and length of the training sub-trajectories"""
+    iterations: int = 6
+    """MPPI iterations per planning call"""
+    num_samples: int = 512
+    """action sequences per MPPI iteration (including the policy prior's)"""
+    num_pi_trajs: int = 24
+    """of those, sequences from the policy prior"""
+    num_elites: int = 64
+    """elite sequences that update the sampling distribution"""
+    min_std: float = 0.05
+    """lowest sampling std"""
+    max_std: float = 2.0
+    """highest (and initial) sampling std"""
+    temperature: float = 0.5
+    """MPPI temperature: elite score = exp(temperature * (value - max value))"""
+    mpc: bool = True
+    """act by latent planning (--no-mpc: by the policy prior alone)"""
+    plan_deadline_ms: float | None = None
+    """planning budget per action in ms: stop iterating before it is exceeded (None: run all
+    iterations; with --real the default is 15 ms)"""
+
+
+def obs_dim_of(cfg: envs.EnvConfig) -> int:
+    """The env's observation size (Eq. 1): L steps x (5 readings + beams + base action (2))."""
+    return cfg.history * (5 + cfg.num_beams + 2)
+
+
+ACT_DIM = 2  # [speed, steering]
+
+
+def resolve(args: Args) -> None:
+    """Fill the fields left to a preset or to the official rules (in place)."""
+    for k, v in MODEL_SIZES[args.model_size].items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    T = args.env.max_episode_steps
+    if args.seed_steps is None:
+        args.seed_steps = max(1000, 5 * T)
+    if args.discount is None:  # official: frac = T / 5, gamma = clip((frac - 1) / frac, .95, .995)
+        frac = T / 5
+        args.discount = float(min(max((frac - 1) / frac, 0.95), 0.995))
+    if args.real and args.plan_deadline_ms is None:
+        args.plan_deadline_ms = REAL_DEADLINE_MS
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers: symlog, discrete regression (two-hot), SimNorm, layers
+# ---------------------------------------------------------------------------------------------
+def symlog(x):
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def two_hot(x, bins):
+    """Scalars (..., 1) -> (..., num_bins): symlog(x) split between its two nearest bins."""
+    vmin, vmax, n = bins[0], bins[-1], bins.numel()
+    pos = (symlog(x).clamp(vmin, vmax) - vmin) / ((vmax - vmin) / (n - 1))
+    lo = pos.floor().clamp(max=n - 1)
+    frac = pos - lo
+    lo = lo.long()
+    out = torch.zeros(*x.shape[:-1], n, device=x.device, dtype=x.dtype)
+    out.scatter_(-1, lo, 1 - frac)
+    return out.scatter_add(-1, (lo + 1).clamp(max=n - 1), frac)
+
+
+def two_hot_inv(logits, bins):
+    """Logits (..., num_bins) -> scalars (..., 1): symexp of the expected bin."""
+    return symexp((F.softmax(logits, dim=-1) * bins).sum(-1, keepdim=True))
+
+
+def soft_ce(logits, target, bins):
+    """Cross-entropy between predicted bins and the two-hot encoding of the target, (..., 1)."""
+    return -(two_hot(target, bins) * F.log_softmax(logits, dim=-1)).sum(-1, keepdim=True)
+
+
+class SimNorm(nn.Module):
+    """Simplicial normalisation: the latent, split into groups of `dim`, a softmax per group.
+    (Written out: F.softmax over a last dim of 8 is several times slower on CPU.)"""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, x):
+        x = x.unflatten(-1, (-1, self.dim))
+        e = (x - x.amax(-1, keepdim=True)).exp()
+        return (e / e.sum(-1, keepdim=True)).flatten(-2)
+
+
+class MishFn(torch.autograd.Function):
+    """Mish, x tanh(softplus(x)), written as x (2 / (1 + q^2) - 1) with q = sigmoid(-x) (since
+    tanh(log(1 + e^x)) = (1 - q^2) / (1 + q^2)): the same function, and with its derivative
+    written out 2-3x faster on CPU than aten::mish, whose loop is not vectorised."""
+
+    @staticmethod
+    def forward(ctx, x):
+        q = torch.sigmoid(-x)
+        t = (q * q).add_(1).reciprocal_().mul_(2).sub_(1)  # tanh(softplus(x))
+        ctx.save_for_backward(x, q, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, g):
+        x, q, t = ctx.saved_tensors
+        return g * torch.addcmul(t, x * (1 - t * t), 1 - q)  # t + x (1 - t^2) sigmoid(x)
+
+
+mish = MishFn.apply
+
+
+class Mish(nn.Module):
+    def forward(self, x):
+        return mish(x)
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None):
+    """Hidden layers Linear -> LayerNorm -> Mish; the last layer plain Linear, or
+    Linear -> LayerNorm -> out_act (SimNorm for the latent)."""
+    dims, layers = [in_dim] + hidden, []
+    for i, o in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(i, o), nn.LayerNorm(o), Mish()]
+    if out_act is None:
+        layers.append(nn.Linear(dims[-1], out_dim))
+    else:
+        layers += [nn.Linear(dims[-1], out_dim), nn.LayerNorm(out_dim), out_act]
+    return nn.Sequential(*layers)
+
+
+class QEnsemble(nn.Module):
+    """num_q Q-functions [z, a] -> num_bins logits, each Linear -> Dropout (first layer) ->
+    LayerNorm -> Mish, twice, then Linear. The heads' weights are stacked, (num_q, in, out),
+    so one batched matmul per layer evaluates every head (or the chosen ones) at once."""
+
+    def __init__(self, num_q: int, in_dim: int, hidden: int, out_dim: int, dropout: float):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, out_dim]
+        self.weight = nn.ParameterList(
+            [nn.Parameter(nn.init.trunc_normal_(torch.empty(num_q, i, o), std=0.02))
+             for i, o in zip(dims[:-1], dims[1:])])
+        self.bias = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, o)) for o in dims[1:]])
+        self.ln_weight = nn.ParameterList([nn.Parameter(torch.ones(num_q, 1, hidden))
+                                           for _ in range(2)])
+        self.ln_bias = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, hidden))
+                                         for _ in range(2)])
+        self.dropout = dropout
+
+    def forward(self, x, heads=None, detach: bool = False):
+        """x (N, in) -> (E, N, out) for all heads, or for `heads` (indices) only. detach: the
+        weights as constants (the policy loss must not move the Q-functions)."""
+        params = [self.weight, self.bias, self.ln_weight, self.ln_bias]
+        params = [[p if heads is None else p[heads] for p in group] for group in params]
+        if detach:
+            params = [[p.detach() for p in group] for group in params]
+        w, b, g, beta = params
+        h = x.expand(w[0].shape[0], *x.shape)
+        for i in range(3):
+            h = torch.baddbmm(b[i], h, w[i])
+            if i < 2:
+                if i == 0 and self.dropout > 0:
+                    h = F.dropout(h, self.dropout, self.training)
+                h = mish(torch.addcmul(beta[i], F.layer_norm(h, h.shape[-1:]), g[i]))
+        return h
+
+
+# ---------------------------------------------------------------------------------------------
+# the world model: encoder, latent dynamics, reward, termination, policy prior, Q ensemble
+# ---------------------------------------------------------------------------------------------
+class WorldModel(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, a: Args):
+        super().__init__()
+        L, M = a.latent_dim, a.mlp_dim
+        self.encoder = mlp(obs_dim, max(a.num_enc_layers - 1, 1) * [a.enc_dim], L,
+                           SimNorm(a.simnorm_dim))
+        self.dynamics = mlp(L + act_dim, [M, M], L, SimNorm(a.simnorm_dim))
+        self.reward_head = mlp(L + act_dim, [M, M], a.num_bins)
+        self.termination_head = mlp(L, [M, M], 1)
+        self.pi_head = mlp(L, [M, M], 2 * act_dim)
+        self.apply(self._init)  # before the ensemble: it initialises its own weights
+        self.qs = QEnsemble(a.num_q, L + act_dim, M, a.num_bins, a.dropout)
+        # zero-initialised last layers: reward and values start at exactly 0
+        nn.init.zeros_(self.reward_head[-1].weight)
+        nn.init.zeros_(self.qs.weight[-1])
+        self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
+        self.register_buffer("bins", torch.linspace(a.vmin, a.vmax, a.num_bins))
+        self.log_std_min, self.log_std_max = a.log_std_min, a.log_std_max
+        self.num_q = a.num_q
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+
+    def encode(self, obs):
+        return self.encoder(obs)
+
+    def next(self, z, a):
+        return self.dynamics(torch.cat([z, a], -1))
+
+    def reward(self, z, a):
+        """Reward logits (..., num_bins)."""
+        return self.reward_head(torch.cat([z, a], -1))
+
+    def termination(self, z):
+        """Termination logit (..., 1) of the latent state reached."""
+        return self.termination_head(z)
+
+    def pi(self, z):
+        """Policy prior: (sampled action, mean action, entropy term), actions tanh-squashed."""
+        mean, log_std = self.pi_head(z).chunk(2, -1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            torch.tanh(log_std) + 1)  # smoothly into [log_std_min, log_std_max]
+        eps = torch.randn_like(mean)
+        u = mean + eps * log_std.exp()
+        gauss = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        action = torch.tanh(u)
+        # log-prob of the squashed Gaussian; the Gaussian part scaled by the action size
+        # (the official "scaled" entropy)
+        log_prob = gauss * mean.shape[-1] - torch.log(F.relu(1 - action.pow(2)) + 1e-6).sum(
+            -1, keepdim=True)
+        return action, torch.tanh(mean), -log_prob
+
+    def q(self, z, a, kind: str = "all", target: bool = False, detach: bool = False):
+        """kind 'all': logits of every head (num_q, ..., bins); 'min' / 'avg': the min / mean
+        value (..., 1) of two heads drawn at random (only those two are computed)."""
+        x = torch.cat([z, a], -1)
+        lead = x.shape[:-1]
+        net = self.target_qs if target else self.qs
+        heads = None if kind == "all" else torch.randperm(self.num_q, device=x.device)[:2]
+        out = net(x.reshape(-1, x.shape[-1]), heads, detach).unflatten(1, lead)
+        if kind == "all":
+            return out
+        v = two_hot_inv(out, self.bins)
+        return v.min(0).values if kind == "min" else v.mean(0)
+
+    @torch.no_grad()
+    def soft_update_target(self, tau: float):
+        for tp, p in zip(self.target_qs.parameters(), self.qs.parameters()):
+            tp.lerp_(p, tau)
+
+
+class RunningScale:
+    """Running 5th-95th percentile range of Q (at least 1), Polyak-averaged at rate tau; the
+    policy loss divides Q by it so that its size does not depend on the reward scale."""
+
+    def __init__(self, tau: float, device):
+        self.value = torch.ones((), device=device)
+        self.tau = tau
+        self.q = torch.tensor([0.05, 0.95], device=device)
+
+    def update(self, x):
+        lo, hi = torch.quantile(x.detach().flatten().float(), self.q)
+        self.value.lerp_(torch.clamp(hi - lo, min=1.0), self.tau)
+
+
+# ---------------------------------------------------------------------------------------------
+# the agent: update and latent MPPI planning
+# ---------------------------------------------------------------------------------------------
+class TDMPC2:
+    def __init__(self, obs_dim: int, act_dim: int, a: Args, device):
+        self.a, self.device, self.act_dim = a, device, act_dim
+        self.model = WorldModel(obs_dim, act_dim, a).to(device).eval()
+        m = self.model
+        self.optim = torch.optim.Adam([
+            {"params": m.encoder.parameters(), "lr": a.lr * a.enc_lr_scale},
+            {"params": [*m.dynamics.parameters(), *m.reward_head.parameters(),
+                        *m.termination_head.parameters(), *m.qs.parameters()]},
+        ], lr=a.lr)
+        self.pi_optim = torch.optim.Adam(m.pi_head.parameters(), lr=a.lr, eps=1e-5)
+        self.scale = RunningScale(a.tau, device)
+        self.rho = a.rho ** torch.arange(a.horizon + 1, dtype=torch.float32, device=device)
+        self.prev_mean = torch.zeros(a.horizon, act_dim, device=device)
+        self.iter_seconds: float | None = None  # running estimate of one MPPI iteration
+
+    # --- learning ---
+    def update(self, batch) -> dict:
+        """One gradient step of the world model and one of the policy prior on a batch of
+        sub-trajectories: obs (H+1, B, D), action (H, B, A), reward and terminated (H, B, 1)."""
+        a, m = self.a, self.model
+        obs, action, reward, terminated = batch
+        H = a.horizon
+        with torch.no_grad():  # TD targets: r + gamma (1 - done) min of two target Qs
+            next_z = m.encode(obs[1:])
+            next_a = m.pi(next_z)[0]
+            td_target = reward + a.discount * (1 - terminated) * m.q(next_z, next_a, "min",
+                                                                     target=True)
+        m.train()
+        # latent rollout from the first observation; consistency with the encoded next ones
+        zs = [m.encode(obs[0])]
+        consistency = 0.0
+        for t in range(H):
+            zs.append(m.next(zs[-1], action[t]))
+            consistency = consistency + self.rho[t] * F.mse_loss(zs[-1], next_z[t])
+        zs = torch.stack(zs)
+        rho = self.rho[:H]
+        reward_loss = (soft_ce(m.reward(zs[:-1], action), reward, m.bins).mean((1, 2)) * rho).sum()
+        q_logits = m.q(zs[:-1], action, "all")  # (num_q, H, B, bins)
+        value_loss = (soft_ce(q_logits, td_target.expand_as(q_logits[..., :1]), m.bins)
+                      .mean((2, 3)) * rho).sum()
+        termination_loss = F.binary_cross_entropy_with_logits(m.termination(zs[1:]), terminated)
+        total = (a.consistency_coef * consistency / H + a.reward_coef * reward_loss / H
+                 + a.value_coef * value_loss / (H * a.num_q)
+                 + a.termination_coef * termination_loss)
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = nn.utils.clip_grad_norm_(m.parameters(), a.grad_clip_norm)
+        self.optim.step()
+
+        # policy prior: maximise the scaled Q (mean of two heads, held fixed) plus entropy
+        zs = zs.detach()
+        pi_action, _, entropy = m.pi(zs)
+        q = m.q(zs, pi_action, "avg", detach=True)
+        self.scale.update(q[0])
+        q = q / self.scale.value
+        pi_loss = (-(a.entropy_coef * entropy + q).mean((1, 2)) * self.rho).mean()
+        self.pi_optim.zero_grad(set_to_none=True)
+        pi_loss.backward()
+        nn.utils.clip_grad_norm_(m.pi_head.parameters(), a.grad_clip_norm)
+        self.pi_optim.step()
+        m.soft_update_target(a.tau)
+        m.eval()
+        return {"consistency_loss": consistency.detach() / H, "reward_loss": reward_loss.detach() / H,
+                "value_loss": value_loss.detach() / (H * a.num_q),
+                "termination_loss": termination_loss.detach(), "total_loss": total.detach(),
+                "pi_loss": pi_loss.detach(), "grad_norm": grad_norm.detach(),
+                "pi_scale": self.scale.value.clone(), "entropy": entropy.detach().mean()}
+
+    # --- planning ---
+    def estimate_value(self, z, actions):
+        """Return of each action sequence (N samples) in the model: discounted predicted rewards
+        until a predicted termination, then the value of the policy prior (two Q heads)."""
+        a, m = self.a, self.model
+        G, discount = 0.0, 1.0
+        alive = torch.ones(z.shape[0], 1, device=z.device)
+        for t in range(a.horizon):
+            r = two_hot_inv(m.reward(z, actions[t]), m.bins)
+            z = m.next(z, actions[t])
+            G = G + discount * alive * r
+            discount *= a.discount
+            alive = alive * (m.termination(z) <= 0).float()  # p(termination) > 0.5: stop
+        return G + discount * alive * m.q(z, m.pi(z)[0], "avg")
+
+    @torch.inference_mode()
+    def plan(self, obs: np.ndarray, t0: bool, eval_mode: bool) -> tuple[np.ndarray, int]:
+        """MPPI in latent space (official: elites, temperature, warm start from the previous
+        mean shifted by one step). Returns the action in [-1, 1] and the iterations run."""
+        a, m = self.a, self.model
+        start = time.perf_counter()
+        deadline = None if a.plan_deadline_ms is None else a.plan_deadline_ms / 1000.0
+        H, S, P, A = a.horizon, a.num_samples, a.num_pi_trajs, self.act_dim
+        z = m.encode(torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0))
+        actions = torch.empty(H, S, A, device=self.device)
+        if P > 0:  # sequences of the policy prior, rolled out in the model
+            zp = z.expand(P, -1)
+            for t in range(H):
+                actions[t, :P] = m.pi(zp)[0]
+                if t < H - 1:
+                    zp = m.next(zp, actions[t, :P])
+        mean = torch.zeros(H, A, device=self.device)
+        std = torch.full((H, A), a.max_std, device=self.device)
+        if not t0:
+            mean[:-1] = self.prev_mean[1:]  # warm start
+        z = z.expand(S, -1)
+        done = 0
+        for _ in range(a.iterations):
+            if deadline is not None and self.iter_seconds is not None:
+                if time.perf_counter() - start + self.iter_seconds > deadline:
+                    break
+            t_iter = time.perf_counter()
+            noise = torch.randn(H, S - P, A, device=self.device)
+            actions[:, P:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
+            value = self.estimate_value(z, actions).nan_to_num(0)
+            elite = torch.topk(value.squeeze(1), a.num_elites).indices
+            elite_value, elite_actions = value[elite], actions[:, elite]
+            score = torch.exp(a.temperature * (elite_value - elite_value.max()))
+            score = score / score.sum()
+            mean = (score.unsqueeze(0) * elite_actions).sum(1)
+            std = ((score.unsqueeze(0) * (elite_actions - mean.unsqueeze(1)) ** 2).sum(1)
+                   .sqrt().clamp(a.min_std, a.max_std))
+            done += 1
+            if deadline is not None:  # measure the iteration (CUDA: wait for it to finish)
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize()
+                dt = time.perf_counter() - t_iter
+                self.iter_seconds = dt if self.iter_seconds is None else (
+                    0.8 * self.iter_seconds + 0.2 * dt)
+        if done == 0:  # no iteration fits the budget: the policy prior's action
+            sample, prior_mean, _ = m.pi(z[:1])
+            action = prior_mean[0] if eval_mode else sample[0]
+        else:  # one elite sequence drawn by score; its first action
+            pick = torch.multinomial(score.squeeze(1), 1)
+            action = elite_actions[0, pick[0]]
+            if not eval_mode:  # exploration noise of the final std
+                action = (action + std[0] * torch.randn(A, device=self.device)).clamp(-1, 1)
+        self.prev_mean.copy_(mean)
+        return action.cpu().numpy(), done  # the one host sync
+
+    @torch.inference_mode()
+    def act_prior(self, obs: np.ndarray, eval_mode: bool) -> np.ndarray:
+        """--no-mpc: the policy prior alone (its mean when evaluating)."""
+        z = self.model.encode(torch.as_tensor(obs, dtype=torch.float32,
+                                             device=self.device).unsqueeze(0))
+        sample, mean, _ = self.model.pi(z)
+        return (mean if eval_mode else sample)[0].cpu().numpy()
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "optim": self.optim.state_dict(),
+                "pi_optim": self.pi_optim.state_dict(), "scale": self.scale.value.clone()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.model.load_state_dict(d["model"])
+        self.optim.load_state_dict(d["optim"])
+        self.pi_optim.load_state_dict(d["pi_optim"])
+        self.scale.value.copy_(d["scale"])
+
+
+# ---------------------------------------------------------------------------------------------
+# replay buffer of whole episodes
+# ---------------------------------------------------------------------------------------------
+class EpisodeBuffer:
+    """Episodes stored back to back. Entry i of an episode holds obs_i and the action, reward
+    and termination flag of the transition that led to it (entry 0: zeros, never used). A
+    sample is horizon + 1 consecutive entries of ONE episode: it never crosses a boundary."""
+
+    def __init__(self, capacity: int, horizon: int, obs_dim: int, act_dim: int):
+        self.capacity, self.horizon = capacity, horizon
+        self.obs = np.zeros((0, obs_dim), np.float32)
+        self.action = np.zeros((0, act_dim), np.float32)
+        self.reward = np.zeros((0, 1), np.float32)
+        self.terminated = np.zeros((0, 1), np.float32)
+        self.lengths: list[int] = []  # entries (= transitions + 1) per episode
+        self.starts = np.zeros(0, np.int64)
+
+    @property
+    def steps(self) -> int:
+        return len(self.obs) - len(self.lengths)
+
+    def add(self, obs, action, reward, terminated) -> None:
+        """One episode: obs (T+1, D), action (T, A), reward (T,), terminated (T,)."""
+        pad = lambda x: np.concatenate([np.zeros((1, *x.shape[1:]), np.float32), x])
+        self.obs = np.concatenate([self.obs, np.asarray(obs, np.float32)])
+        self.action = np.concatenate([self.action, pad(np.asarray(action, np.float32))])
+        self.reward = np.concatenate([self.reward, pad(np.asarray(reward, np.float32)[:, None])])
+        self.terminated = np.concatenate(
+            [self.terminated, pad(np.asarray(terminated, np.float32)[:, None])])
+        self.lengths.append(len(obs))
+        while self.steps > self.capacity and len(self.lengths) > 1:  # drop the oldest episode
+            n = self.lengths.pop(0)
+            self.obs, self.action = self.obs[n:], self.action[n:]
+            self.reward, self.terminated = self.reward[n:], self.terminated[n:]
+        self._index()
+
+    def _index(self) -> None:
+        offsets = np.cumsum([0] + self.lengths[:-1])
+        self.starts = np.concatenate([np.arange(o, o + n - self.horizon) for o, n in
+                                      zip(offsets, self.lengths) if n > self.horizon]
+                                     or [np.zeros(0, np.int64)]).astype(np.int64)
+
+    def sample(self, batch_size: int, device):
+        idx = self.starts[np.random.randint(len(self.starts), size=batch_size)]
+        idx = idx[None, :] + np.arange(self.horizon + 1)[:, None]  # (H+1, B)
+        t = lambda x: torch.as_tensor(x, device=device)
+        return (t(self.obs[idx]), t(self.action[idx[1:]]), t(self.reward[idx[1:]]),
+                t(self.terminated[idx[1:]]))
+
+    def state_dict(self) -> dict:
+        return {"obs": torch.from_numpy(self.obs), "action": torch.from_numpy(self.action),
+                "reward": torch.from_numpy(self.reward),
+                "terminated": torch.from_numpy(self.terminated), "lengths": list(self.lengths)}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.obs, self.action = d["obs"].numpy(), d["action"].numpy()
+        self.reward, self.terminated = d["reward"].numpy(), d["terminated"].numpy()
+        self.lengths = list(d["lengths"])
+        self._index()
+
+
+# ---------------------------------------------------------------------------------------------
+# checkpoints (weights_only-safe: tensors, numbers, strings, lists, dicts)
+# ---------------------------------------------------------------------------------------------
+def rng_state() -> dict:
+    np_state = np.random.get_state(legacy=False)
+    return {"random": random.getstate(), "torch": torch.get_rng_state(),
+            "numpy": {"key": torch.as_tensor(np_state["state"]["key"].astype(np.int64)),
+                      "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
+                      "gauss": float(np_state["gauss"])}}
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate((s["random"][0], tuple(s["random"][1]), s["random"][2]))
+    torch.set_rng_state(s["torch"].cpu())
+    n = s["numpy"]
+    np.random.set_state({"bit_generator": "MT19937", "has_gauss": n["has_gauss"], "gauss": n["gauss"],
+                         "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]}})
+
+
+def dataclass_from(cls, d: dict):
+    """Rebuild a (nested) config dataclass from a checkpoint's dict, ignoring unknown keys."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            if isinstance(v, dict) and dataclasses.is_dataclass(f.default_factory):
+                v = dataclass_from(f.default_factory, v)  # the nested --env / --real-car
+            kw[f.name] = v
+    return cls(**kw)
+
+
+def load_checkpoint(path: str, device) -> dict:
+    """Load one of this script's checkpoints; raise ValueError (one line) for anything else."""
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # not a torch file, truncated, foreign pickle...
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or "algo" not in ckpt:
+        raise ValueError(f"{path} is not a checkpoint of this repo's scripts")
+    if ckpt["algo"] != ALGO:
+        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not {ALGO}")
+    missing = {"agent", "buffer", "args", "obs_dim", "act_dim"} - set(ckpt)
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}")
+    return ckpt
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    tmp = f"{path}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash mid-write keeps the previous checkpoint
+
+
+# ---------------------------------------------------------------------------------------------
+# the script
+# ---------------------------------------------------------------------------------------------
+def validate(args: Args) -> None:
+    """Refuse settings that make no sense, with one line, before any env or device is built."""
+    if args.model_size not in MODEL_SIZES:
+        raise ValueError(f"--model-size must be one of {sorted(MODEL_SIZES)}, got {args.model_size}")
+    resolve(args)
+    for name in ("total_episodes", "eval_episodes", "enc_dim", "mlp_dim", "latent_dim",
+                 "num_enc_layers", "simnorm_dim", "batch_size", "horizon", "iterations",
+                 "num_samples", "num_elites", "seed_steps"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("lr", "enc_lr_scale", "grad_clip_norm", "tau", "rho", "min_std", "max_std",
+                 "temperature"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    for name in ("consistency_coef", "reward_coef", "value_coef", "termination_coef",
+                 "entropy_coef"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+    if args.num_q < 2:
+        raise ValueError(f"--num-q must be >= 2 (targets use two random heads), got {args.num_q}")
+    if args.latent_dim % args.simnorm_dim:
+        raise ValueError(f"--latent-dim ({args.latent_dim}) must be a multiple of --simnorm-dim "
+                         f"({args.simnorm_dim})")
+    if args.num_bins < 2 or not args.vmin < args.vmax:
+        raise ValueError(f"need --num-bins >= 2 and --vmin < --vmax, got {args.num_bins}, "
+                         f"{args.vmin}, {args.vmax}")
+    if not 0 <= args.dropout < 1:
+        raise ValueError(f"--dropout must be in [0, 1), got {args.dropout}")
+    if not args.log_std_min < args.log_std_max:
+        raise ValueError(f"--log-std-min ({args.log_std_min}) must be below --log-std-max")
+    if not (0 < args.discount <= 1 and args.tau <= 1 and args.rho <= 1):
+        raise ValueError(f"--discount, --tau and --rho must be in (0, 1], got {args.discount}, "
+                         f"{args.tau}, {args.rho}")
+    if args.min_std > args.max_std:
+        raise ValueError(f"--min-std ({args.min_std}) must not exceed --max-std ({args.max_std})")
+    if not 0 <= args.num_pi_trajs < args.num_samples:
+        raise ValueError(f"--num-pi-trajs must be in [0, --num-samples), got {args.num_pi_trajs}")
+    if args.num_elites > args.num_samples:
+        raise ValueError(f"--num-elites ({args.num_elites}) must not exceed --num-samples "
+                         f"({args.num_samples})")
+    if args.buffer_size < args.env.max_episode_steps:
+        raise ValueError(f"--buffer-size ({args.buffer_size}) must hold at least one episode "
+                         f"({args.env.max_episode_steps} steps)")
+    if args.plan_deadline_ms is not None and not (np.isfinite(args.plan_deadline_ms)
+                                                  and args.plan_deadline_ms > 0):
+        raise ValueError(f"--plan-deadline-ms must be > 0, got {args.plan_deadline_ms}")
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0, got {args.threads}")
+    if args.resume and args.eval_checkpoint:
+        raise ValueError("--resume and --eval-checkpoint exclude each other")
+    if args.cuda and not torch.cuda.is_available():
+        raise ValueError("--cuda was given but CUDA is not available")
+    args.env.validate()
+
+
+def check_dims(ckpt: dict, args: Args, path: str) -> None:
+    if (ckpt["obs_dim"], ckpt["act_dim"]) != (obs_dim_of(args.env), ACT_DIM):
+        raise ValueError(f"{path} has observation/action size {ckpt['obs_dim']}/{ckpt['act_dim']}, "
+                         f"the env has {obs_dim_of(args.env)}/{ACT_DIM} (check --env.history, "
+                         f"--env.num-beams)")
+
+
+def make_env(args: Args):
+    return envs.make(args.env, residual=args.residual, real=args.real, real_car=args.real_car,
+                     render_mode="rgb_array" if args.capture_video else None)
+
+
+def action_map(env):
+    """centre and half width of the env's action box: a_env = centre + half * a."""
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    return (high + low) / 2, (high - low) / 2
+
+
+class PlanStats:
+    """Planning latency, iterations and deadline misses of one episode."""
+
+    def __init__(self):
+        self.ms, self.iters = [], []
+
+    def __call__(self, agent: TDMPC2, obs, t0: bool, eval_mode: bool) -> np.ndarray:
+        start = time.perf_counter()
+        if agent.a.mpc:
+            action, iters = agent.plan(obs, t0, eval_mode)
+        else:
+            action, iters = agent.act_prior(obs, eval_mode), 0
+        self.ms.append((time.perf_counter() - start) * 1000)
+        self.iters.append(iters)
+        return action
+
+    def misses(self, deadline_ms: float | None) -> int:
+        return 0 if deadline_ms is None else int(np.sum(np.asarray(self.ms) > deadline_ms))
+
+    def log(self, writer, step: int, misses_total: int) -> None:
+        if self.ms:
+            writer.add_scalar("charts/plan_ms_median", float(np.median(self.ms)), step)
+            writer.add_scalar("charts/plan_ms_p99", float(np.percentile(self.ms, 99)), step)
+            writer.add_scalar("charts/plan_iterations", float(np.mean(self.iters)), step)
+            writer.add_scalar("charts/deadline_misses", misses_total, step)
+
+
+def evaluate(args: Args, device) -> None:
+    ckpt = load_checkpoint(args.eval_checkpoint, device)
+    saved = dataclass_from(Args, ckpt["args"])
+    if saved.residual != args.residual:
+        print(f"note: the checkpoint was trained with residual={saved.residual}; evaluating so",
+              flush=True)
+        args.residual = saved.residual
+    check_dims(ckpt, args, args.eval_checkpoint)
+    # the model and planner come from the checkpoint; the deadline follows the command line
+    saved.plan_deadline_ms, saved.mpc = args.plan_deadline_ms, args.mpc
+    agent = TDMPC2(ckpt["obs_dim"], ckpt["act_dim"], saved, device)
+    agent.model.load_state_dict(ckpt["agent"]["model"])
+    env = make_env(args)
+    run_name = f"{ckpt['run_name']}_eval"
+    if args.capture_video:
+        env = envs.record_video(env, f"runs/{run_name}/videos")
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", envs.hparams_table(args))
+    centre, half = action_map(env)
+    returns, collisions, misses = [], 0, 0
+    obs, _ = env.reset(seed=args.seed)
+    try:
+        for k in range(1, args.eval_episodes + 1):
+            ep_return, ep_len, stats = 0.0, 0, PlanStats()
+            while True:
+                a = stats(agent, obs, t0=ep_len == 0, eval_mode=True)  # no exploration noise
+                obs, reward, terminated, truncated, info = env.step(centre + half * a)
+                ep_return += reward
+                ep_len += 1
+                if terminated or truncated:
+                    break
+            collisions += int(terminated)
+            misses += stats.misses(args.plan_deadline_ms)
+            returns.append(ep_return)
+            writer.add_scalar("eval/episodic_return", ep_return, k)
+            writer.add_scalar("eval/episodic_length", ep_len, k)
+            stats.log(writer, k, misses)
+            print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} length {ep_len} "
+                  f"collisions {collisions} plan {np.median(stats.ms):.1f} ms", flush=True)
+            if k < args.eval_episodes:
+                obs, _ = env.reset()
+    except KeyboardInterrupt:
+        print("interrupted: stopping the car", file=sys.stderr)
+    finally:
+        env.close()
+        writer.close()
+    if returns:
+        print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
+              f"collisions {collisions}", flush=True)
+
+
+class DeferInterrupt:
+    """Inside `with`: a Ctrl-C only sets .hit (checked between gradient steps, so that the
+    model is never saved half-updated); outside it raises KeyboardInterrupt as usual."""
+
+    hit = False
+
+    def __enter__(self):
+        self.hit = False
+        self.old = signal.signal(signal.SIGINT, lambda *_: setattr(self, "hit", True))
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self.old)
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    try:
+        validate(args)
+        device = torch.device("cuda" if args.cuda else "cpu")
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        if args.eval_checkpoint:
+            random.seed(args.seed)
+            np.random.seed(args.seed)
+            torch.manual_seed(args.seed)
+            return evaluate(args, device)
+        ckpt = None
+        if args.resume:
+            ckpt = load_checkpoint(args.resume, device)
+            # the run's own settings come from the checkpoint; only these follow the command line
+            keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
+                                                   "capture_video", "resume", "plan_deadline_ms")}
+            args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            check_dims(ckpt, args, args.resume)
+            if ckpt["episode"] >= args.total_episodes:
+                raise ValueError(f"{args.resume} already holds {ckpt['episode']} episodes; raise "
+                                 f"--total-episodes to continue")
+        # seeding (restored below on --resume)
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        env = make_env(args)
+    except (ValueError, envs.RealCarUnavailable) as e:
+        sys.exit(f"error: {e}")
+
+    obs_dim = obs_dim_of(args.env)
+    assert env.observation_space.shape == (obs_dim,)
+    agent = TDMPC2(obs_dim, ACT_DIM, args, device)
+    buffer = EpisodeBuffer(args.buffer_size, args.horizon, obs_dim, ACT_DIM)
+    global_step, episode, collisions, updates, misses = 0, 0, 0, 0, 0
+    run_name = f"{envs.env_id(args.real)}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"])
+        buffer.load_state_dict(ckpt["buffer"])
+        global_step, episode, collisions = ckpt["global_step"], ckpt["episode"], ckpt["collisions"]
+        updates, misses, run_name = ckpt["updates"], ckpt["deadline_misses"], ckpt["run_name"]
+        set_rng_state(ckpt["rng"])
+        print(f"resuming {run_name} at episode {episode}, step {global_step} "
+              f"({buffer.steps} buffer steps, {updates} updates)", flush=True)
+    run_dir = f"runs/{run_name}"
+    os.makedirs(f"{run_dir}/paths", exist_ok=True)
+    ckpt_path = f"{run_dir}/checkpoint.pt"
+    if args.capture_video:
+        env = envs.record_video(env, f"{run_dir}/videos")
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(run_dir, purge_step=global_step if ckpt is not None else None)
+    if ckpt is None:
+        writer.add_text("hyperparameters", envs.hparams_table(args))
+    print(f"{run_name}: {sum(p.numel() for p in agent.model.parameters() if p.requires_grad):,} "
+          f"learnable parameters, discount {args.discount:.3f}, {args.seed_steps} seed steps, "
+          f"planning deadline {args.plan_deadline_ms or 'none'} ms", flush=True)
+
+    def checkpoint() -> None:
+        if not args.save_model:
+            return
+        save_checkpoint(ckpt_path, {
+            "algo": ALGO, "obs_dim": obs_dim, "act_dim": ACT_DIM, "args": dataclasses.asdict(args),
+            "agent": agent.state_dict(), "buffer": buffer.state_dict(), "global_step": global_step,
+            "episode": episode, "collisions": collisions, "updates": updates,
+            "deadline_misses": misses, "run_name": run_name, "rng": rng_state()})
+
+    centre, half = action_map(env)
+    start, start_step, ep_lengths = time.time(), global_step, []
+    interrupted, stop_reason = False, ""
+    try:
+        obs, _ = env.reset(seed=args.seed)
+        while episode < args.total_episodes:
+            # --- drive one episode (no learning while the car moves) ---
+            ep_obs, ep_act, ep_rew, ep_term = [obs], [], [], []
+            ep_return, speed_sum, stats = 0.0, 0.0, PlanStats()
+            warmup = updates == 0  # uniform random actions until the first update
+            while True:
+                if warmup:
+                    a = np.random.uniform(-1, 1, ACT_DIM).astype(np.float32)
+                else:
+                    a = stats(agent, obs, t0=len(ep_act) == 0, eval_mode=False)
+                obs, reward, terminated, truncated, info = env.step(centre + half * a)
+                ep_obs.append(obs)
+                ep_act.append(a)
+                ep_rew.append(reward)
+                ep_term.append(float(terminated))  # a truncation is not a termination
+                ep_return += reward
+                speed_sum += info["speed"]
+                if terminated or truncated:
+                    break
+            buffer.add(np.stack(ep_obs), np.stack(ep_act), np.asarray(ep_rew), np.asarray(ep_term))
+            length = len(ep_act)
+            global_step += length
+            episode += 1
+            collisions += int(terminated)
+            ep_lengths.append(length)
+            misses += stats.misses(args.plan_deadline_ms)
+
+            # --- learn while paused: update-to-data ratio 1 once the warm-up is collected ---
+            t_update, metrics = time.time(), []
+            if global_step >= args.seed_steps and len(buffer.starts) > 0:
+                if updates == 0:
+                    print(f"warm-up done ({global_step} random steps): {global_step} updates",
+                          flush=True)
+                with DeferInterrupt() as pause:
+                    while updates < global_step and not pause.hit:
+                        metrics.append(agent.update(buffer.sample(args.batch_size, device)))
+                        updates += 1
+                interrupted = pause.hit
+            update_seconds = time.time() - t_update
+
+            sps = (global_step - start_step) / max(time.time() - start, 1e-9)
+            writer.add_scalar("charts/episodic_return", ep_return, global_step)
+            writer.add_scalar("charts/episodic_length", length, global_step)
+            writer.add_scalar("charts/collisions", collisions, global_step)
+            writer.add_scalar("charts/mean_speed", speed_sum / length, global_step)
+            writer.add_scalar("charts/episode", episode, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/update_seconds", update_seconds, global_step)
+            writer.add_scalar("charts/updates", updates, global_step)
+            stats.log(writer, global_step, misses)
+            if metrics:  # means over this episode's updates (one host sync)
+                means = torch.stack([torch.stack(list(m.values())) for m in metrics]).mean(0)
+                for k, v in zip(metrics[0], means.tolist()):
+                    writer.add_scalar(f"losses/{k}", v, global_step)
+            if "episode_path" in info:
+                np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
+            left = (args.total_episodes - episode) * (time.time() - start) / len(ep_lengths)
+            plan = f" plan {np.median(stats.ms):.0f} ms" if stats.ms else ""
+            print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
+                  f"length {length} collisions {collisions} SPS {sps:.0f} "
+                  f"ETA {left / 60:.1f} min{plan}", flush=True)
+            if interrupted:  # Ctrl-C during the updates: the rest are done after the next episode
+                break
+            if episode == args.total_episodes:
+                checkpoint()
+                break
+            obs, info = env.reset()
+            writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
+            checkpoint()
+    except KeyboardInterrupt:  # while driving: the unfinished episode is dropped
+        interrupted = True
+    except envs.RealCarUnavailable as e:  # a lost device mid-run (the car has braked)
+        interrupted, stop_reason = True, f"device error: {e}"
+    finally:
+        env.close()  # stops the car
+        if interrupted:
+            checkpoint()
+        writer.close()
+    if interrupted:
+        where = f"saved {ckpt_path}" if args.save_model else "nothing saved (--no-save-model)"
+        print(f"interrupted at episode {episode}{' (' + stop_reason + ')' if stop_reason else ''}"
+              f": car stopped, {where}; continue with --resume {ckpt_path}", file=sys.stderr)
+        sys.exit(130 if not stop_reason else 1)
+    print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
+          f"{updates} updates, {misses} deadline misses in {(time.time() - start) / 60:.1f} min",
+          flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,317 @@
+"""tdmpc2.py: the exact pieces (symlog / two-hot, SimNorm, Mish, the batched Q ensemble, the
+episode buffer), the planner on a world model of known reward, and end-to-end runs with a tiny
+model (20-step episodes, 40 warm-up steps) that really update."""
+from __future__ import annotations
+
+import glob
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+import tdmpc2  # noqa: E402
+
+TINY = ["--model-size", "1", "--enc-dim", "32", "--mlp-dim", "32", "--latent-dim", "16",
+        "--num-samples", "32", "--num-elites", "8", "--num-pi-trajs", "4", "--batch-size", "16",
+        "--seed-steps", "40", "--env.max-episode-steps", "20", "--threads", "1"]
+
+
+def run(cwd, *args, timeout=180):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    return subprocess.run([sys.executable, os.path.join(REPO, "tdmpc2.py"), *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def lengths(stdout: str) -> list[int]:
+    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout,
+                                       re.M)]
+
+
+def load(path):
+    return torch.load(path, weights_only=True)
+
+
+def small_args(**kw) -> tdmpc2.Args:
+    a = tdmpc2.Args(model_size=1, enc_dim=32, mlp_dim=32, latent_dim=16, **kw)
+    tdmpc2.validate(a)
+    return a
+
+
+# --- exact pieces ---------------------------------------------------------------------------
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-2e4, 2e4, allow_nan=False))
+def test_symlog_two_hot_round_trip(x):
+    bins = torch.linspace(-10, 10, 101)
+    t = torch.tensor([[x]], dtype=torch.float32)
+    assert tdmpc2.symexp(tdmpc2.symlog(t)).item() == pytest.approx(x, rel=1e-5, abs=1e-5)
+    p = tdmpc2.two_hot(t, bins)
+    assert p.shape == (1, 101) and (p >= 0).all() and (p > 0).sum() <= 2
+    assert p.sum().item() == pytest.approx(1.0, abs=1e-6)
+    # the expected bin is symlog(x) (linear interpolation), so the decoder returns x
+    assert (p * bins).sum().item() == pytest.approx(tdmpc2.symlog(t).item(), abs=1e-5)
+    back = tdmpc2.two_hot_inv(torch.log(p.clamp_min(1e-30)), bins).item()
+    assert back == pytest.approx(x, rel=1e-4, abs=1e-4)
+    # the cross-entropy to the target is smallest at the target's own encoding
+    ce = tdmpc2.soft_ce(torch.log(p.clamp_min(1e-30)), t, bins).item()
+    other = tdmpc2.soft_ce(torch.log(tdmpc2.two_hot(t + 5.0, bins).clamp_min(1e-30)), t, bins)
+    assert ce < other.item()
+
+
+def test_two_hot_clamps_beyond_the_support():
+    bins = torch.linspace(-10, 10, 101)
+    big = torch.tensor([[1e6], [-1e6]])  # symlog(1e6) = 13.8 > 10: the edge bins
+    p = tdmpc2.two_hot(big, bins)
+    assert p[0, -1] == 1 and p[1, 0] == 1 and torch.allclose(p.sum(-1), torch.ones(2))
+
+
+def test_simnorm_groups_sum_to_one():
+    x = torch.randn(7, 64) * torch.tensor([0.1, 10.0, 1000.0, 1.0]).repeat_interleave(16)
+    y = tdmpc2.SimNorm(8)(x)
+    groups = y.view(7, 8, 8)
+    assert torch.isfinite(y).all() and (y >= 0).all()
+    torch.testing.assert_close(groups.sum(-1), torch.ones(7, 8))
+    torch.testing.assert_close(groups, F.softmax(x.view(7, 8, 8), -1))
+
+
+def test_mish_matches_torch_and_its_gradient():
+    x = torch.linspace(-60, 60, 2001, dtype=torch.float64)
+    torch.testing.assert_close(tdmpc2.mish(x), F.mish(x))
+    xg = (torch.randn(50, dtype=torch.float64) * 4).requires_grad_()
+    assert torch.autograd.gradcheck(tdmpc2.mish, (xg,))
+
+
+def test_q_ensemble_is_the_heads_evaluated_one_by_one():
+    torch.manual_seed(0)
+    q = tdmpc2.QEnsemble(num_q=5, in_dim=6, hidden=8, out_dim=3, dropout=0.0)
+    for p in q.parameters():  # non-trivial LayerNorm and last-layer parameters
+        p.data.normal_()
+    x = torch.randn(4, 6)
+    out = q(x)
+    for e in range(5):
+        h = x
+        for i in range(3):
+            h = h @ q.weight[i][e] + q.bias[i][e]
+            if i < 2:
+                h = F.mish(F.layer_norm(h, (8,)) * q.ln_weight[i][e] + q.ln_bias[i][e])
+        torch.testing.assert_close(out[e], h)
+    heads = torch.tensor([3, 1])
+    torch.testing.assert_close(q(x, heads), out[heads])
+
+
+def test_world_model_sizes_and_zero_initialised_heads():
+    a = tdmpc2.Args()  # the 5M default
+    tdmpc2.validate(a)
+    m = tdmpc2.WorldModel(75, 2, a)
+    learnable = sum(p.numel() for p in m.parameters() if p.requires_grad)
+    assert 5.0e6 < learnable < 5.6e6  # 4.96M official (no termination head) + 0.53M for it
+    assert not any(p.requires_grad for p in m.target_qs.parameters())
+    z = m.encode(torch.rand(9, 75))
+    torch.testing.assert_close(z.view(9, -1, 8).sum(-1), torch.ones(9, 64))
+    act = torch.rand(9, 2) * 2 - 1
+    # zero-initialised last layers: uniform bins, i.e. reward and values 0
+    assert torch.all(m.reward(z, act) == 0) and torch.all(m.q(z, act, "all") == 0)
+    assert m.q(z, act, "all").shape == (5, 9, 101)
+    assert m.q(z, act, "avg").abs().max() < 1e-6
+
+
+def test_buffer_samples_never_cross_an_episode_boundary():
+    np.random.seed(0)
+    buf = tdmpc2.EpisodeBuffer(capacity=62, horizon=3, obs_dim=2, act_dim=1)
+    for ep, T in enumerate([10, 2, 25, 7, 30]):  # the 2-step episode is too short to sample
+        obs = np.stack([np.full(T + 1, ep), np.arange(T + 1)], 1)
+        buf.add(obs, np.arange(T)[:, None] + 1, np.arange(T) + 1.0, np.r_[np.zeros(T - 1), 1])
+    assert buf.lengths == [26, 8, 31] and buf.steps == 62  # the oldest dropped whole
+    obs, act, rew, term = buf.sample(4000, "cpu")
+    assert obs.shape == (4, 4000, 2) and act.shape == (3, 4000, 1) and term.shape == (3, 4000, 1)
+    ep, i = obs[..., 0], obs[..., 1]
+    assert torch.all(ep == ep[0]) and torch.all(i[1:] - i[:-1] == 1)
+    assert set(ep[0].tolist()) == {2.0, 3.0, 4.0}
+    # entry i holds the action/reward of the transition into obs_i; termination only at the end
+    torch.testing.assert_close(act[..., 0], i[1:])
+    torch.testing.assert_close(rew[..., 0], i[1:])
+    last = {2: 25, 3: 7, 4: 30}
+    torch.testing.assert_close(term[..., 0], (i[1:] == torch.tensor(
+        [last[int(e)] for e in ep[0]])).float())
+
+
+# --- the planner ----------------------------------------------------------------------------
+def known_model_agent(target, **kw):
+    """A world model whose reward is known: r = -|a - target|_1, the latent never changes,
+    nothing terminates and the values are 0. Only the planner is left to find target."""
+    torch.manual_seed(0)
+    agent = tdmpc2.TDMPC2(75, 2, small_args(**kw), torch.device("cpu"))
+    m = agent.model
+    tgt = torch.tensor(target)
+    m.reward = lambda z, a: torch.log(tdmpc2.two_hot(
+        -(a - tgt).abs().sum(-1, keepdim=True), m.bins).clamp_min(1e-30))
+    m.next = lambda z, a: z
+    m.termination = lambda z: torch.full((*z.shape[:-1], 1), -10.0)
+    m.q = lambda z, a, kind="all", **_: torch.zeros(*z.shape[:-1], 1)
+    return agent
+
+
+def test_planner_beats_random_actions_on_a_known_model():
+    target = [0.6, -0.4]
+    agent = known_model_agent(target)
+    obs = np.random.rand(75).astype(np.float32)
+    planned = [agent.plan(obs, t0=True, eval_mode=True) for _ in range(5)]
+    assert all(iters == 6 for _, iters in planned)  # no deadline: every iteration
+    err = np.mean([np.abs(a - target).sum() for a, _ in planned])
+    rng = np.random.default_rng(0)
+    random_err = np.abs(rng.uniform(-1, 1, (1000, 2)) - target).sum(1).mean()
+    assert err < 0.1 < random_err / 5, (err, random_err)
+    # the warm start keeps the plan: the next step starts from the shifted mean
+    a1, _ = agent.plan(obs, t0=False, eval_mode=True)
+    assert np.abs(a1 - target).sum() < 0.2
+    # training adds exploration noise of the final std; the action stays in the box
+    noisy = np.stack([agent.plan(obs, t0=False, eval_mode=False)[0] for _ in range(5)])
+    assert np.all(np.abs(noisy) <= 1) and np.ptp(noisy, 0).max() > 1e-4
+
+
+def test_deadline_always_returns_an_action():
+    agent = known_model_agent([0.6, -0.4], plan_deadline_ms=1e-3)
+    obs = np.random.rand(75).astype(np.float32)
+    a, iters = agent.plan(obs, t0=True, eval_mode=True)
+    assert iters == 1 and agent.iter_seconds > 0  # no estimate yet: one iteration, measured
+    a, iters = agent.plan(obs, t0=False, eval_mode=True)
+    assert iters == 0  # no iteration fits: the policy prior's mean
+    with torch.no_grad():
+        z = agent.model.encode(torch.as_tensor(obs)[None])
+        prior = agent.model.pi(z)[1][0].numpy()
+    np.testing.assert_allclose(a, prior, atol=1e-6)
+    agent.a.plan_deadline_ms = 1e4  # a generous budget: all iterations again
+    assert agent.plan(obs, t0=False, eval_mode=True)[1] == 6
+
+
+# --- end-to-end -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """3 episodes of <= 20 steps, 40 warm-up steps: a burst of updates, then one per step."""
+    cwd = tmp_path_factory.mktemp("train")
+    p = run(cwd, "--total-episodes", "4", *TINY)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
+    return cwd, run_dir, p.stdout
+
+
+def scalars(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+def test_training_updates_between_episodes(trained):
+    cwd, run_dir, out = trained
+    ck = load(os.path.join(run_dir, "checkpoint.pt"))
+    lens = lengths(out)
+    assert len(lens) == 4 and ck["episode"] == 4 and ck["global_step"] == sum(lens) >= 40
+    assert ck["algo"] == "tdmpc2" and (ck["obs_dim"], ck["act_dim"]) == (75, 2)
+    assert ck["updates"] == ck["global_step"]  # update-to-data ratio 1 after the warm-up
+    assert "warm-up done" in out and re.search(r"plan \d+ ms", out)  # then the planner drove
+    model = ck["agent"]["model"]
+    assert model["reward_head.6.weight"].abs().sum() > 0  # zero-initialised, now learned
+    assert model["qs.weight.2"].abs().sum() > 0
+    assert not torch.equal(model["qs.weight.0"], model["target_qs.weight.0"])  # Polyak lags
+    assert ck["buffer"]["lengths"] == [n + 1 for n in lens]
+    for tag in ("charts/episodic_return", "charts/collisions", "charts/mean_speed",
+                "charts/reset_steps", "charts/SPS", "charts/update_seconds",
+                "charts/plan_ms_median", "charts/deadline_misses", "losses/consistency_loss",
+                "losses/value_loss", "losses/termination_loss", "losses/pi_loss"):
+        assert scalars(run_dir, tag), tag
+    assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4
+
+
+def test_resume_continues_counters_and_buffer(trained, tmp_path):
+    _, run_dir, out = trained
+    src = os.path.join(run_dir, "checkpoint.pt")
+    first = load(src)
+    # resume a copy, from another folder: the run folder is the checkpoint's run name
+    path = tmp_path / "runs" / os.path.basename(run_dir) / "checkpoint.pt"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(open(src, "rb").read())
+    p = run(tmp_path, "--resume", str(path), "--total-episodes", "5", "--batch-size", "999")
+    assert p.returncode == 0, p.stderr
+    assert "resuming" in p.stdout and re.search(r"^episode 5/5", p.stdout, re.M)
+    assert glob.glob(str(tmp_path / "runs" / "*")) == [str(path.parent)]
+    ck = load(path)
+    assert ck["episode"] == 5 and ck["global_step"] == first["global_step"] + lengths(p.stdout)[0]
+    assert ck["updates"] == ck["global_step"] and ck["args"]["batch_size"] == 16
+    assert ck["buffer"]["lengths"][:4] == first["buffer"]["lengths"]
+    n = sum(first["buffer"]["lengths"])
+    assert torch.equal(ck["buffer"]["obs"][:n], first["buffer"]["obs"])
+    p2 = run(tmp_path, "--resume", str(path), "--total-episodes", "5")
+    assert p2.returncode != 0 and p2.stderr.strip().startswith("error:")
+    assert "raise --total-episodes" in p2.stderr
+
+
+def test_eval_is_deterministic_and_learns_nothing(trained, tmp_path):
+    _, run_dir, _ = trained
+    path = os.path.join(run_dir, "checkpoint.pt")
+    before = open(path, "rb").read()
+
+    def mean_return():
+        p = run(tmp_path, "--eval-checkpoint", path, "--eval-episodes", "2",
+                "--env.max-episode-steps", "20")
+        assert p.returncode == 0, p.stderr
+        assert len(re.findall(r"^eval episode \d/2 return", p.stdout, re.M)) == 2
+        return float(re.search(r"eval mean return (-?[\d.]+)", p.stdout).group(1))
+
+    assert mean_return() == mean_return()  # no exploration noise, seeded planner and env
+    assert open(path, "rb").read() == before
+    assert glob.glob(str(tmp_path / "runs" / f"{os.path.basename(run_dir)}_eval" / "events.*"))
+
+
+def test_ctrl_c_saves_and_stops(tmp_path):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "tdmpc2.py"), "--total-episodes",
+                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("episode 2/"):
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "interrupted" in err and "--resume" in err
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["episode"] >= 2 and sum(ck["buffer"]["lengths"]) == ck["global_step"] + ck["episode"]
+
+
+def test_bad_input_gives_one_line(trained, tmp_path):
+    torch.save({"algo": "ppo", "obs_dim": 75, "act_dim": 2}, tmp_path / "ppo.pt")
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    good = os.path.join(trained[1], "checkpoint.pt")
+    cases = [
+        (["--total-episodes", "0"], "--total-episodes must be >= 1"),
+        (["--model-size", "7"], "--model-size must be one of"),
+        (["--latent-dim", "12"], "multiple of --simnorm-dim"),
+        (["--num-elites", "600"], "--num-elites (600) must not exceed"),
+        (["--plan-deadline-ms", "0"], "--plan-deadline-ms must be > 0"),
+        (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),
+        (["--resume", "missing.pt"], "does not exist"),
+        (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not tdmpc2"),
+        (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
+        (["--eval-checkpoint", good, "--env.num-beams", "10"], "observation/action size 75/2"),
+    ]
+    env = {**os.environ, "PYTHONPATH": REPO}
+    procs = [subprocess.Popen([sys.executable, os.path.join(REPO, "tdmpc2.py"), *a],
+                              cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for a, _ in cases]
+    for (a, msg), proc in zip(cases, procs):
+        out, err = proc.communicate(timeout=180)
+        assert proc.returncode != 0, a
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and msg in lines[0], (a, err)
+    assert not os.path.exists(tmp_path / "runs")  # nothing was started
