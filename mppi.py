@@ -55,6 +55,12 @@ class MPPIConfig:
     w_stuck: float = 2.0
     """cost per predicted step in collision (beyond Eq. 2): staying in a wall must cost more
     than reversing out of it (|speed_min| * w_v per step)"""
+    w_terminal: float = 10.0
+    """weight of the terminal cost (beyond Eq. 2): the clearance level where the last
+    predicted state would be after another ``lookahead`` seconds straight on at its speed. A 0.1 s horizon sees 0.3 m at 3 m/s, less than the braking distance;
+    this term lets the planner turn or brake for a wall it would otherwise see too late"""
+    lookahead: float = 0.2
+    """s of straight travel at the last predicted speed for the terminal cost"""
     reset_dt: float = 0.05
     """s per prediction step in reset mode (in collision now, or within reset_hold solves of
     it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
@@ -76,8 +82,9 @@ class MPPIConfig:
     """m per cost-map cell"""
     clearance: float = 0.25
     """m beyond the lethal distance over which the clearance cost falls from 1 to 0"""
-    extent: float = 1.2
-    """the cost map covers +-extent m around the LiDAR"""
+    extent: float = 0.9
+    """returns within +-extent m of the LiDAR enter the cost map (the planner reaches about
+    0.6 m at 3 m/s over 0.1 s, plus the footprint)"""
 
     def validate(self) -> "MPPIConfig":
         for name in ("num_samples", "horizon"):
@@ -88,6 +95,7 @@ class MPPIConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
         for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
+                     "w_terminal", "lookahead",
                      "collision_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -113,8 +121,8 @@ def scan_points(scan: np.ndarray) -> np.ndarray:
 def footprint_circles(length: float = 0.58, width: float = 0.31, margin: float = 0.05):
     """The car's footprint as a capsule of three circles on its axis: (offsets from the centre
     of gravity, radius). Radius width/2 + margin; the end circles sit width/4 inside the
-    bumpers, so the capsule covers the whole rectangle with at least 2 cm to spare (5 cm at
-    the sides, 3 cm at the corners, 13 cm ahead and behind)."""
+    bumpers, so the capsule covers the whole rectangle with at least 1.5 cm to spare (1.7 cm
+    at the sides between the circles, 3 cm at the corners, 13 cm ahead and behind)."""
     end = length / 2 - width / 4
     return np.array([-end, 0.0, end]), width / 2 + margin
 
@@ -173,7 +181,8 @@ class CostMap:
         occ[idx[ok, 0] * self.n + idx[ok, 1]] = 1.0
         conv = np.fft.irfft2(np.fft.rfft2(occ.reshape(self.n, self.n))[None] * self.kernel_f,
                              s=(self.n, self.n))
-        level = np.minimum(conv[1], 0.999).reshape(-1)
+        level = np.clip(conv[1], 0.0, 0.999).reshape(-1)
+        level[level < 1e-4] = 0.0  # FFT round-off far from any return
         level[conv[0].reshape(-1) > 0.5] = 1.0
         with np.errstate(invalid="ignore"):
             ranges = np.where(np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE), scan, np.inf)
@@ -184,9 +193,15 @@ class CostMap:
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Cost level at points in the LiDAR frame (1 = lethal); beyond the map the nearest
         border cell answers (the map is sized so that the planner's reach stays inside)."""
-        i = np.clip(((x - self.origin) * self.inv_res).astype(np.int32), 0, self.n - 1)
-        j = np.clip(((y - self.origin) * self.inv_res).astype(np.int32), 0, self.n - 1)
-        return self.level[i * self.n + j]
+        scale, off = np.float32(self.inv_res), np.float32(-self.origin * self.inv_res)
+        i = (x * scale + off).astype(np.int32)
+        j = (y * scale + off).astype(np.int32)
+        for k in (i, j):
+            np.maximum(k, 0, out=k)
+            np.minimum(k, self.n - 1, out=k)
+        i *= self.n
+        i += j
+        return np.take(self.level, i)
 
 
 class MPPI:
@@ -222,12 +237,62 @@ class MPPI:
         """Base-policy interface of envs.mdp: a Reading in, an action out."""
         return self.solve(reading.scan, reading.speed, reading.steering)
 
+    def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float):
+        """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns
+        (x, y, yaw, v, heading, tan(delta)), each (T, K), the CG in the LiDAR frame after
+        each step; heading = yaw before the step + slip angle beta."""
+        c = self.cfg
+        T, _, K = actions.shape
+        f32 = np.float32
+        cmd = actions.astype(f32, copy=False)
+        # actuators, step by step: steering slews at sv_max, speed follows the command with
+        # the F1TENTH low-level gains (accelerate, brake, reverse, brake while reversing)
+        gains = np.array([10 * c.a_max / 20.0, 10 * c.a_max / 5.0,
+                          2 * c.a_max / 20.0, 2 * c.a_max / 5.0], dtype=f32)
+        dsv, amax = f32(c.sv_max * dt), f32(c.a_max)
+        vs, deltas = np.empty((T, K), dtype=f32), np.empty((T, K), dtype=f32)
+        v = np.full(K, speed, dtype=f32)
+        delta = np.full(K, steering, dtype=f32)
+        for t in range(T):
+            step = cmd[t, 1] - delta
+            np.minimum(step, dsv, out=step)
+            np.maximum(step, -dsv, out=step)
+            delta += step
+            dv = cmd[t, 0] - v
+            kp = gains[((v <= 0) << 1) | (dv <= 0)]
+            kp *= dv
+            np.minimum(kp, amax, out=kp)
+            np.maximum(kp, -amax, out=kp)
+            kp *= f32(dt)
+            v += kp
+            vs[t], deltas[t] = v, delta
+        # kinematic bicycle at the CG: rates in one go over the horizon, then the running sums
+        # (row by row: numpy's cumsum along the leading axis is several times slower)
+        tan_d = np.tan(deltas)
+        yaws = vs * tan_d
+        yaws *= f32(dt / c.wheelbase)
+        heading = np.arctan(f32(c.lr / c.wheelbase) * tan_d)
+        for t in range(1, T):
+            yaws[t] += yaws[t - 1]
+            heading[t] += yaws[t - 1]
+        xs = vs * np.cos(heading)
+        ys = vs * np.sin(heading)
+        xs *= f32(dt)
+        ys *= f32(dt)
+        xs[0] -= f32(c.lidar_x)
+        for t in range(1, T):
+            xs[t] += xs[t - 1]
+            ys[t] += ys[t - 1]
+        return xs, ys, yaws, vs, heading, tan_d
+
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
                        dt: float | None = None) -> np.ndarray:
-        """Predicted cumulative reward of each action sequence (K, T, 2) on the current cost
-        map. Per predicted step, with I the footprint capsule touching a lethal cell:
+        """Predicted cumulative reward of each of the K action sequences, given as (T, 2, K)
+        (step, [speed, steering], sample), on the current cost map. Per predicted step, with
+        I the footprint capsule touching a lethal cell:
             Eq. (2)                      w_v v (1 - I) - w_c |v| I
             beyond Eq. (2)               - w_stuck I - w_clear * clearance level
+        plus the terminal cost (see w_terminal).
         A state in collision earns no speed reward (the wall stops the car) and costs w_stuck,
         and the clearance level rises to 1 over the last ``clearance`` metres before a
         collision: together they make reversing out of a contact the best plan, where Eq. (2)
@@ -235,40 +300,35 @@ class MPPI:
         cannot drive through the wall)."""
         c = self.cfg
         dt = c.dt if dt is None else dt
-        K, T = actions.shape[:2]
-        xs, ys, yaws, vs = (np.empty((T, K), dtype=np.float32) for _ in range(4))
-        x = np.full(K, -c.lidar_x, dtype=np.float32)
-        y = np.zeros(K, dtype=np.float32)
-        yaw = np.zeros(K, dtype=np.float32)
-        v = np.full(K, speed, dtype=np.float32)
-        delta = np.full(K, steering, dtype=np.float32)
-        kp_fwd, kp_brake = 10 * c.a_max / 20.0, 10 * c.a_max / 5.0  # F1TENTH low-level gains
-        kp_rev, kp_rev_brake = 2 * c.a_max / 5.0, 2 * c.a_max / 20.0
-        dsv, k_beta = c.sv_max * dt, c.lr / c.wheelbase
-        cmd = np.ascontiguousarray(actions.transpose(1, 2, 0), dtype=np.float32)  # (T, 2, K)
-        for t in range(T):
-            delta += np.clip(cmd[t, 1] - delta, -dsv, dsv)
-            dv = cmd[t, 0] - v
-            kp = np.where(v > 0, np.where(dv > 0, kp_fwd, kp_brake),
-                          np.where(dv > 0, kp_rev_brake, kp_rev))
-            v += np.clip(kp * dv, -c.a_max, c.a_max) * dt
-            tan_d = np.tan(delta)
-            heading = yaw + np.arctan(k_beta * tan_d)
-            x += v * np.cos(heading) * dt
-            y += v * np.sin(heading) * dt
-            yaw += v * tan_d * (dt / c.wheelbase)
-            xs[t], ys[t], yaws[t], vs[t] = x, y, yaw, v
-        # footprint circles of every predicted state, looked up in one go
+        T, _, K = actions.shape
+        f32 = np.float32
+        xs, ys, yaws, vs, heading, tan_d = self.predict(actions, speed, steering, dt)
+        # the footprint circles of every predicted state, looked up in one go
         cy, sy = np.cos(yaws), np.sin(yaws)
-        o = self.circles[:, None, None]
+        o = self.circles.astype(f32)[:, None, None]
         level = self.costmap.lookup(xs + o * cy, ys + o * sy).max(axis=0)  # (T, K)
         hit = level >= 1.0
         # once clear, a new hit is a crash that lasts for the rest of the horizon
-        clear_before = np.logical_or.accumulate(~hit, axis=0)
-        clear_before = np.concatenate((np.zeros((1, K), bool), clear_before[:-1]))
-        hit |= np.logical_or.accumulate(hit & clear_before, axis=0)
+        clear = ~hit[0]
+        for t in range(1, T):
+            crash = hit[t] & clear
+            if t + 1 < T:
+                clear |= ~hit[t]
+            if crash.any():
+                hit[t:] |= crash
         level[hit] = 1.0
-        r = np.where(hit, -(c.w_c * np.abs(vs) + c.w_stuck), c.w_v * vs) - c.w_clear * level
+        r = np.where(hit, -(c.w_c * np.abs(vs) + f32(c.w_stuck)), c.w_v * vs)
+        r -= f32(c.w_clear) * level
+        # terminal cost: the footprint carried on straight along the last heading. Straight,
+        # not on the model's arc: on this floor the car turns far wider than the kinematic
+        # model believes, and a planner trusting the arc runs into the wall
+        reach = vs[-1] * f32(c.lookahead)
+        h = heading[-1]
+        tx, ty = xs[-1] + reach * np.cos(h), ys[-1] + reach * np.sin(h)
+        o1 = o[:, 0]
+        term = self.costmap.lookup(tx + o1 * cy[-1], ty + o1 * sy[-1]).max(axis=0)
+        term[hit[-1]] = 1.0
+        r[-1] -= f32(c.w_terminal) * term
         return r.sum(axis=0, dtype=np.float64)
 
     def solve(self, scan: np.ndarray, speed: float, steering: float) -> np.ndarray:
@@ -282,16 +342,26 @@ class MPPI:
         else:
             self.since_collision += 1
         reset_mode = self.since_collision < c.reset_hold
-        noise = self.rng.standard_normal((c.num_samples, c.horizon, 2), dtype=np.float32)
-        noise *= self.sigma.astype(np.float32)
-        noise[0] = 0.0  # the previous solution itself is always a candidate
-        actions = np.clip(self.mean[None] + noise, self.low, self.high)
+        # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
+        # laid out (T, 2, K) as the rollout wants them
+        K, T = c.num_samples, c.horizon
+        u = self.rng.random((2, T, K), dtype=np.float32)
+        rad = np.sqrt(-2.0 * np.log1p(-u[0]))
+        u[1] *= np.float32(2 * math.pi)
+        actions = np.empty((T, 2, K), dtype=np.float32)
+        np.multiply(rad, np.cos(u[1]), out=actions[:, 0])
+        np.multiply(rad, np.sin(u[1]), out=actions[:, 1])
+        actions *= self.sigma.astype(np.float32)[None, :, None]
+        actions[:, :, 0] = 0.0  # the previous solution itself is always a candidate
+        actions += self.mean.astype(np.float32)[:, :, None]
+        np.maximum(actions, self.low.astype(np.float32)[None, :, None], out=actions)
+        np.minimum(actions, self.high.astype(np.float32)[None, :, None], out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt)
         # Eq. (5) solved by importance weighting: w ~ exp(R / lambda)
         w = np.exp((reward - reward.max()) / c.temperature)
         w /= w.sum()
-        self.mean = np.einsum("k,ktd->td", w, actions)
+        self.mean = (actions @ w.astype(np.float32)).astype(np.float64)
         first = self.mean[0].copy()
         self.mean = np.concatenate((self.mean[1:], self.mean[-1:]))  # warm start, shifted
         return first

@@ -57,8 +57,8 @@ class Args:
     """write runs/{run_name}/checkpoint.pt after every episode (needed for --resume)"""
     resume: str | None = None
     """continue the run of this checkpoint (same run folder, counters, buffer); the run's
-    settings come from the checkpoint, only --total-episodes, --threads, --cuda and
-    --save-model/--no-save-model are taken from the command line"""
+    settings come from the checkpoint, only --total-episodes, --threads, --cuda,
+    --capture-video and --save-model/--no-save-model are taken from the command line"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's policy deterministically (no noise, no learning) and exit"""
     eval_episodes: int = 10
@@ -95,9 +95,10 @@ class Args:
     target_network_frequency: int = 1
     """the frequency of updates of the target networks"""
     alpha: float = 0.2
-    """entropy regularization coefficient (the starting value with --autotune)"""
+    """entropy regularization coefficient (fixed; used only with --no-autotune)"""
     autotune: bool = True
-    """automatic tuning of the entropy coefficient (target entropy -|A|)"""
+    """automatic tuning of the entropy coefficient from alpha = 1 (log alpha = 0, as in the SAC
+    authors' code), with target entropy -|A|"""
     hidden_dim: int = 256
     """width of the two hidden layers of the actor and the critics"""
 
@@ -225,8 +226,8 @@ def load_checkpoint(path: str) -> dict:
     """Load and check a checkpoint of this script; one clear line (sys.exit) if it is not one."""
     if not os.path.isfile(path):
         sys.exit(f"error: checkpoint {path!r} does not exist")
-    try:  # our own file: it holds RNG states and the args, hence weights_only=False
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    try:  # tensors, numbers, strings and containers only: loading runs no pickled code
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file gets the same one line
         sys.exit(f"error: cannot read checkpoint {path!r}: {type(e).__name__}: {e}")
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
@@ -240,6 +241,17 @@ def load_checkpoint(path: str) -> dict:
     if ckpt["act_dim"] != ACT_DIM or ckpt["obs_dim"] != obs_dim_of(ckpt["args"].env):
         sys.exit(f"error: {path!r} has inconsistent observation/action sizes")
     return ckpt
+
+
+def numpy_rng_state() -> tuple:
+    """numpy's global RNG state with the key array as a tensor (loadable with weights_only)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached
+
+
+def set_numpy_rng_state(state: tuple) -> None:
+    name, keys, pos, has_gauss, cached = state
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
 
 
 def save_checkpoint(path: str, state: dict) -> None:
@@ -301,9 +313,12 @@ def main() -> None:
     if args.resume:  # the run's own settings; the budget and the machine from the command line
         args = dataclasses.replace(ckpt["args"], total_episodes=args.total_episodes,
                                    threads=args.threads, cuda=args.cuda, save_model=args.save_model,
-                                   resume=args.resume)
+                                   capture_video=args.capture_video, resume=args.resume)
     if evaluating:  # the policy as trained (its size, full or residual action); the env, the
         # car and the seed from the command line (e.g. evaluate on another --env.mu)
+        if args.residual != ckpt["args"].residual:
+            print(f"note: the checkpoint was trained with residual={ckpt['args'].residual}; "
+                  f"evaluating so", flush=True)
         args.residual, args.hidden_dim = ckpt["args"].residual, ckpt["args"].hidden_dim
         run_name = ckpt["run_name"] + "_eval"
     elif args.resume:
@@ -348,7 +363,8 @@ def main() -> None:
     q_optimizer = torch.optim.Adam(q_params, lr=args.q_lr)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
     target_entropy = -float(act_dim)  # -|A|
-    log_alpha = torch.tensor([float(np.log(max(args.alpha, 1e-8)))], device=device, requires_grad=True)
+    log_alpha = torch.tensor([0.0 if args.autotune else float(np.log(max(args.alpha, 1e-8)))],
+                             device=device, requires_grad=True)
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
     episode, global_step, num_updates, collisions = 0, 0, 0, 0
@@ -366,7 +382,7 @@ def main() -> None:
         episode, global_step = ckpt["episode"], ckpt["global_step"]
         num_updates, collisions = ckpt["num_updates"], ckpt["collisions"]
         random.setstate(ckpt["rng"]["python"])
-        np.random.set_state(ckpt["rng"]["numpy"])
+        set_numpy_rng_state(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         print(f"resuming {run_name} after episode {episode} (step {global_step}, "
               f"{rb.size} transitions in the buffer)", flush=True)
@@ -387,7 +403,7 @@ def main() -> None:
             "log_alpha": log_alpha.detach().cpu(), "a_optimizer": a_optimizer.state_dict(),
             "buffer": rb.state_dict(), "episode": episode, "global_step": global_step,
             "num_updates": num_updates, "collisions": collisions,
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+            "rng": {"python": random.getstate(), "numpy": numpy_rng_state(),
                     "torch": torch.get_rng_state()}})
 
     # Ctrl-C: the first one ends the episode here and saves (the loop checks `stop`); a second
@@ -527,8 +543,10 @@ def main() -> None:
         env.close()  # stops the car
         writer.close()
     if stop["why"] is not None:
-        saved = f"; resume with --resume {ckpt_path}" if args.save_model and os.path.exists(ckpt_path) else ""
-        sys.exit(f"stopped: {stop['why']} after episode {episode}{saved}")
+        saved = (f"; continue with --resume {ckpt_path}" if args.save_model and os.path.exists(ckpt_path)
+                 else "; nothing saved")
+        print(f"{stop['why']} at episode {episode}: car stopped{saved}", file=sys.stderr)
+        sys.exit(130 if stop["why"].startswith("interrupted") else 1)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions"
           + (f"; checkpoint {ckpt_path}" if args.save_model else ""))
 

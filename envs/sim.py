@@ -238,6 +238,8 @@ class SimCar:
         accel, sv = pid(speed, delayed, s[3], s[2])
         sv, accel = constrain(s[2], s[3], sv, accel)
         new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating)
+        if not P.s_min <= new[2] <= P.s_max:  # the servo stops at its limit
+            new = new[:2] + (min(max(new[2], P.s_min), P.s_max),) + new[3:]
         if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
             tan_d = math.tan(new[2])
             beta = math.atan(tan_d * P.lr / (P.lf + P.lr))

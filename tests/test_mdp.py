@@ -1,0 +1,213 @@
+"""The reset-free MDP (envs/mdp.py), tested with stand-in base policies of known output so
+that it is tested apart from MPPI; and the env as built by envs.make."""
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+from envs import EnvConfig
+from envs.mdp import RANGE_BOUNDS, SPEED_BOUNDS, downsample_indices
+
+
+class StandIn:
+    """A base policy that always answers the same action."""
+
+    def __init__(self, action=(1.0, 0.1)):
+        self.action = np.array(action, dtype=float)
+        self.seeds = []
+
+    def __call__(self, reading):
+        return self.action
+
+    def seed(self, seed):
+        self.seeds.append(seed)
+
+
+def make(base=(1.0, 0.1), residual=False, **kw):
+    kw.setdefault("lidar_noise", 0.0)
+    return envs.make(EnvConfig(**kw), residual=residual, base=StandIn(base))
+
+
+def drive_into_wall(env, action=(3.0, 0.0)):
+    for k in range(500):
+        obs, r, term, trunc, info = env.step(np.array(action))
+        if term:
+            return k + 1, r, info
+    raise AssertionError("never collided")
+
+
+def test_spaces_and_layout():
+    env = make()
+    assert env.observation_space.shape == (3 * 25,)  # L = 3 x (5 + 18 ranges + 2)
+    assert env.observation_space.dtype == np.float32
+    assert env.action_space.low.tolist() == pytest.approx([-1.0, -0.4189])
+    assert env.action_space.high.tolist() == pytest.approx([3.0, 0.4189])
+    res = make(residual=True)
+    assert res.action_space.high.tolist() == pytest.approx([2.0, 0.4189])  # half the range
+    assert res.action_space.low.tolist() == pytest.approx([-2.0, -0.4189])
+    assert downsample_indices(18).tolist()[:3] == [0, 63, 127]
+    assert downsample_indices(18)[-1] == 1080
+
+
+def test_observation_entries_are_the_normalised_readings():
+    env = make(base=(1.5, -0.2))
+    obs, _ = env.reset(seed=0)
+    for _ in range(20):
+        obs, *_ = env.step(np.array([2.0, 0.1]))
+    r = env.unwrapped.reading
+    last = obs[-25:]
+    lo, hi = SPEED_BOUNDS
+    assert last[0] == pytest.approx((r.speed - lo) / (hi - lo), abs=1e-6)
+    assert last[4] == pytest.approx((r.steering + 0.4189) / (2 * 0.4189), abs=1e-6)
+    d = r.scan[downsample_indices(18)]
+    assert last[5:23] == pytest.approx(np.clip(d / RANGE_BOUNDS[1], 0, 1), abs=1e-6)
+    assert last[23] == pytest.approx((1.5 + 1.0) / 4.0) and last[24] == pytest.approx(0.5 - 0.2 / 0.8378, abs=1e-6)
+    # the history holds the previous steps in order (oldest first)
+    assert obs[25] != obs[50] or obs[0] != obs[25]
+
+
+def test_reward_is_eq2_on_the_state_reached():
+    env = make(w_v=1.0, w_c=2.0)
+    env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(np.array([2.0, 0.0]))
+    assert not info["collision"] and r == pytest.approx(info["speed"])
+    steps, r, info = drive_into_wall(env)
+    v = info["speed"]
+    assert info["collision"]
+    assert r == pytest.approx(v - 2.0 * abs(v))  # w_v v - w_c |v| I
+
+
+def test_full_command_and_residual_semantics():
+    env = make(base=(1.0, 0.1))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([2.0, -0.3]))
+    assert info["applied_action"] == pytest.approx([2.0, -0.3])  # w_b = 0
+    _, _, _, _, info = env.step(np.array([5.0, -1.0]))
+    assert info["applied_action"] == pytest.approx([3.0, -0.4189])  # clipped to the bounds
+    env = make(base=(1.0, 0.1), residual=True)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.5, -0.3]))
+    assert info["applied_action"] == pytest.approx([1.5, -0.2])  # a + w_b a_base, w_b = 1
+    _, _, _, _, info = env.step(np.array([2.0, 0.4]))
+    assert info["applied_action"] == pytest.approx([3.0, 0.4189])
+
+
+def test_collision_terminates_and_the_base_policy_overrides():
+    env = make(base=(1.0, 0.0), max_reset_steps=5)  # a base that cannot back out
+    env.reset(seed=0)
+    steps, r, info = drive_into_wall(env)
+    assert info["collision"] and info["override"] is False
+    with pytest.warns(UserWarning, match="restartable"):
+        obs, info = env.reset()
+    assert info["reset_timeout"] and info["reset_steps"] == 5 and info["collision"]
+    # still in collision: the learner's action is replaced by the base action (Eq. 4)
+    _, _, term, _, info = env.step(np.array([-1.0, 0.3]))
+    assert info["override"] and info["applied_action"] == pytest.approx([1.0, 0.0])
+    assert term
+
+
+def test_reset_free_reset_drives_out_with_the_base_policy_and_never_teleports():
+    env = make(base=(-1.0, 0.0), restart_clear_steps=10)  # a base that reverses
+    env.reset(seed=0)
+    drive_into_wall(env)
+    before = env.unwrapped.car.info()["pose"]
+    obs, info = env.reset()
+    after = info["pose"]
+    assert 10 <= info["reset_steps"] < 200 and not info["reset_timeout"]
+    assert not info["collision"]
+    moved = math.hypot(after[0] - before[0], after[1] - before[1])
+    assert 0 < moved <= info["reset_steps"] * 1.0 * 0.02 + 1e-6  # driven, at <= 1 m/s
+    # after a truncation there is no reset driving at all, and the pose is kept
+    env = make(base=(0.0, 0.0), max_episode_steps=30)
+    env.reset(seed=0)
+    for k in range(30):
+        _, _, term, trunc, info = env.step(np.array([0.5, 0.2]))
+    assert trunc and not term
+    pose = info["pose"]
+    _, info = env.reset()
+    assert info["reset_steps"] == 0 and info["pose"] == pose
+
+
+def test_truncation_after_500_steps():
+    env = make(base=(0.0, 0.0))
+    env.reset(seed=0)
+    for k in range(500):
+        _, _, term, trunc, info = env.step(np.array([0.0, 0.0]))
+        assert not term
+        assert trunc == (k == 499)
+    assert info["episode_path"].shape == (500, 3)
+
+
+def test_seeded_reset_restarts_from_the_initial_pose_and_reseeds():
+    env = make(lidar_noise=0.01)
+    base = env.unwrapped.base_policy
+    o1, i1 = env.reset(seed=7)
+    for _ in range(30):
+        env.step(np.array([2.0, 0.3]))
+    o2, i2 = env.reset(seed=7)
+    assert np.array_equal(o1, o2) and i1["pose"] == i2["pose"] == (0.0, -0.75, 0.0)
+    assert base.seeds == [7, 7]
+
+
+def test_nonfinite_actions_are_replaced_by_the_base_action_and_counted():
+    env = make(base=(1.0, 0.1))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([np.nan, 0.0]))
+    assert info["applied_action"] == pytest.approx([1.0, 0.1]) and info["nonfinite_actions"] == 1
+    _, _, _, _, info = env.step(np.array([0.0, np.inf]))
+    assert info["nonfinite_actions"] == 2
+    with pytest.raises(ValueError, match="2 entries"):
+        env.step(np.zeros(3))
+
+
+def test_observations_stay_in_the_unit_box_over_long_random_rollouts():
+    env = make(base=(0.5, 0.0), residual=True, lidar_noise=0.05, imu_noise=0.5)
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    low, high, ends = 1.0, 0.0, 0
+    for _ in range(3000):
+        obs, r, term, trunc, _ = env.step(env.action_space.sample())
+        assert obs.dtype == np.float32 and obs.shape == (75,)
+        low, high = min(low, obs.min()), max(high, obs.max())
+        if term or trunc:
+            ends += 1
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                obs, _ = env.reset()
+    assert 0.0 <= low and high <= 1.0 and ends > 0
+
+
+def test_bad_settings_are_refused_with_the_field_named():
+    for kw, field in [({"wall_radius": 0.0}, "wall_radius"), ({"history": 0}, "history"),
+                      ({"mu": -0.1}, "mu"), ({"tyre_model": "magic"}, "tyre_model"),
+                      ({"speed_min": 4.0}, "speed_min"), ({"obs_delay": -1}, "obs_delay"),
+                      ({"mu": float("nan")}, "mu")]:
+        with pytest.raises(ValueError, match=field):
+            envs.make(EnvConfig(**kw))
+
+
+def test_gymnasium_env_checker_and_registration():
+    from gymnasium.utils.env_checker import check_env
+    env = envs.make(EnvConfig())  # the real MPPI base policy: determinism needs its seeding
+    check_env(env, skip_render_check=True)
+    env = gym.make(envs.SIM_ID, cfg=EnvConfig(mu=0.3))
+    assert env.unwrapped.cfg.mu == 0.3
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+
+
+def test_render_draws_the_arena_the_car_and_the_scan():
+    env = envs.make(EnvConfig(), base=StandIn(), render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(np.array([1.0, 0.0]))
+    frame = env.render()
+    assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+    car = np.all(frame == (240, 150, 30), axis=-1)
+    scan = np.all(frame == (30, 170, 60), axis=-1)
+    wall = np.all(frame == (60, 60, 60), axis=-1)
+    assert car.sum() > 50 and scan.sum() > 200 and wall.sum() > 500
+    rows, cols = np.nonzero(car)
+    assert rows.mean() > 250  # the car starts below the centre (y = -0.75)

@@ -1,0 +1,181 @@
+"""mppi.py: cost map, collision indicator and model against hand-computed values, and the
+planner's behaviour (braking for walls, speeding in open space, stochasticity, reset)."""
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import envs
+import mppi
+from mppi import (MPPI, SCAN_ANGLES, CostMap, MPPIConfig, collision_indicator,
+                  footprint_circles)
+
+
+def scan_of_points(points):
+    """A scan whose only returns are the given (x, y) points in the LiDAR frame."""
+    scan = np.full(1081, np.nan)
+    for x, y in points:
+        i = int(round(math.atan2(y, x) / (2 * math.pi / 1440))) + 540
+        scan[i] = math.hypot(x, y)
+    return scan
+
+
+def wall_ahead(distance):
+    """A flat wall across the front at x = distance (LiDAR frame)."""
+    c = np.cos(SCAN_ANGLES)
+    with np.errstate(divide="ignore"):
+        r = np.where(c > 0.05, distance / c, np.nan)
+    return np.where(r < 20.0, r, np.nan)
+
+
+def test_footprint_capsule_covers_the_car():
+    offsets, radius = footprint_circles(0.58, 0.31, 0.05)
+    assert radius == pytest.approx(0.205)
+    assert offsets == pytest.approx([-0.2125, 0.0, 0.2125])
+    # every point of the 0.58 x 0.31 rectangle is inside the capsule
+    xs, ys = np.meshgrid(np.linspace(-0.29, 0.29, 59), np.linspace(-0.155, 0.155, 32))
+    d = np.min([np.hypot(xs - o, ys) for o in offsets], axis=0)
+    assert d.max() < radius - 0.015  # with at least 1.5 cm to spare
+
+
+def test_collision_indicator_on_known_scans():
+    # LiDAR 0.10 m ahead of the CG: the front circle centre is at x = 0.1125 in its frame
+    assert collision_indicator(scan_of_points([(0.1125 + 0.20, 0.0)]))
+    assert not collision_indicator(scan_of_points([(0.1125 + 0.21, 0.0)]))
+    assert collision_indicator(scan_of_points([(-0.1, 0.20)]))       # beside the car
+    assert not collision_indicator(scan_of_points([(-0.1, 0.21)]))
+    # LiDAR error codes are no returns: NaN, inf, 0 and below 20 mm never collide
+    bad = np.full(1081, np.nan)
+    bad[::4], bad[1::4], bad[2::4] = 0.0, np.inf, 0.01
+    assert not collision_indicator(bad)
+    with pytest.raises(ValueError, match="1081"):
+        collision_indicator(np.ones(10))
+
+
+def test_cost_map_levels_against_hand_computed_values():
+    cfg = MPPIConfig()
+    cm = CostMap(cfg).build(scan_of_points([(0.5, 0.0)]))
+    r_l, w = cm.r_lethal, cfg.clearance
+    look = lambda x, y: float(cm.lookup(np.array([x], np.float32), np.array([y], np.float32))[0])
+    assert look(0.5, 0.0) == 1.0                  # on the return
+    assert look(0.5, r_l - 0.03) == 1.0           # inside the lethal disk
+    # on the cone: level = 1 - (d - r_lethal) / clearance (one grid cell of tolerance)
+    d = r_l + 0.5 * w
+    assert look(0.5, d) == pytest.approx(0.5, abs=0.1)
+    assert look(0.5, -(r_l + 0.8 * w)) == pytest.approx(0.2, abs=0.1)
+    assert look(0.0, -0.8) == 0.0                 # far from everything
+    assert look(-0.5, 0.0) == 0.0                 # behind the car, unseen: free
+    cm.build(wall_ahead(0.6))
+    assert look(1.0, 0.3) == 1.0                  # behind the wall: unknown, lethal
+    assert look(-0.5, 0.0) == 0.0
+
+
+def test_model_rollout_against_hand_computed_values():
+    p = MPPI(MPPIConfig(num_samples=2), seed=0)
+    T, dt, L = 10, 0.01, 0.3302
+    act = np.zeros((T, 2, 2), np.float32)
+    act[:, 0, :] = 2.0                        # hold 2 m/s
+    act[:, 1, 1] = 0.1                        # sample 1 holds 0.1 rad
+    x, y, yaw, v, heading, _ = p.predict(act, 2.0, 0.1, dt)
+    assert v == pytest.approx(np.full((T, 2), 2.0))
+    assert x[-1, 0] == pytest.approx(-0.10 + 2.0 * T * dt, abs=1e-3)  # sample 0 straightens
+    rate = 2.0 * math.tan(0.1) / L                                  # sample 1: yaw' = v tan/L
+    assert yaw[:, 1] == pytest.approx(rate * dt * np.arange(1, T + 1), rel=1e-4)
+    beta = math.atan(0.17145 / L * math.tan(0.1))
+    assert heading[0, 1] == pytest.approx(beta, rel=1e-4)
+    # speed follows the command with the low-level gain, bounded by a_max
+    act[:, 0, :] = 3.0
+    _, _, _, v, _, _ = p.predict(act, 0.5, 0.0, dt)
+    assert v[0, 0] == pytest.approx(0.5 + min(4.755 * 2.5, 9.51) * dt, rel=1e-5)
+    # steering slews at sv_max: 0.032 rad per 10 ms step
+    act[:, 1, :] = 0.4
+    *_, tan_d = p.predict(act, 1.0, 0.0, dt)
+    assert math.atan(tan_d[0, 0]) == pytest.approx(0.032, rel=1e-4)
+    # in open space the reward is Eq. (2) alone: sum of w_v v
+    p.costmap.build(np.full(1081, np.nan))
+    act[:, 0, :], act[:, 1, :] = 2.0, 0.0
+    assert p.rollout_reward(act, 2.0, 0.0) == pytest.approx([20.0, 20.0], rel=1e-5)
+
+
+def solve_many(planner, scan, speed, steering, n):
+    return np.array([planner.solve(scan, speed, steering) for _ in range(n)])
+
+
+def test_wall_straight_ahead_brakes_or_steers_away():
+    planner = MPPI(MPPIConfig(temperature=0.1), seed=0)
+    scan = wall_ahead(0.9)
+    speed = 2.5
+    acts = solve_many(planner, scan, speed, 0.0, 5)
+    a = acts[-1]
+    assert a[0] < speed - 0.5 or abs(a[1]) > 0.25
+
+
+def test_open_space_accelerates_toward_the_speed_limit():
+    planner = MPPI(MPPIConfig(temperature=0.1), seed=0)
+    acts = solve_many(planner, np.full(1081, np.nan), 1.0, 0.0, 20)
+    assert acts[-5:, 0].mean() > 2.7
+
+
+def test_small_temperature_makes_repeated_solves_vary_more():
+    scan = wall_ahead(1.2)
+    spread = {}
+    for lam in (0.001, 0.1):
+        planner = MPPI(MPPIConfig(temperature=lam), seed=1)
+        acts = []
+        for _ in range(80):
+            planner.reset()  # the same state and warm start every time: only sampling differs
+            acts.append(planner.solve(scan, 1.5, 0.0))
+        spread[lam] = np.std(acts, axis=0)
+    assert spread[0.001][1] > 1.2 * spread[0.1][1]
+    assert spread[0.001][0] > spread[0.1][0]
+
+
+def test_bad_scans_plan_without_failing():
+    planner = MPPI(MPPIConfig(), seed=0)
+    scan = wall_ahead(1.0)
+    scan[::3] = np.nan
+    scan[1::7] = np.inf
+    scan[2::11] = 0.0
+    scan[5::13] = 0.005
+    a = planner.solve(scan, 1.0, 0.0)
+    assert np.all(np.isfinite(a))
+    assert -1.0 <= a[0] <= 3.0 and abs(a[1]) <= 0.4189
+    with pytest.raises(ValueError, match="finite"):
+        planner.solve(scan, float("nan"), 0.0)
+
+
+def test_inconsistent_settings_are_refused():
+    for kw, name in [({"horizon": 0}, "horizon"), ({"num_samples": 0}, "num_samples"),
+                     ({"temperature": 0.0}, "temperature"), ({"temperature": -1.0}, "temperature"),
+                     ({"speed_min": 5.0}, "speed_min"), ({"dt": float("nan")}, "dt")]:
+        with pytest.raises(ValueError, match=name):
+            MPPI(MPPIConfig(**kw))
+
+
+def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
+    env = envs.make(envs.EnvConfig(max_reset_steps=400))
+    env.reset(seed=3)
+    steps = []
+    for heading in (0.0, 0.4, -0.4):  # head-on and at angles, full speed into the wall
+        for _ in range(300):
+            _, _, term, _, info = env.step(np.array([3.0, heading]))
+            if term:
+                break
+        assert term
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a reset timeout would warn
+            _, info = env.reset()
+        assert not info["collision"] and not info["reset_timeout"]
+        steps.append(info["reset_steps"])
+    assert max(steps) < 400
+
+
+def test_base_policy_interface_takes_a_reading():
+    env = envs.make(envs.EnvConfig())
+    env.reset(seed=0)
+    reading = env.unwrapped.reading
+    planner = MPPI(MPPIConfig(), seed=0)
+    a = planner(reading)
+    assert a.shape == (2,) and np.all(np.isfinite(a))
+    assert isinstance(env.unwrapped.base_policy, mppi.MPPI)

@@ -1,0 +1,104 @@
+"""End to end: the scripts' ``--real`` path against the emulated VESC (pty) and UST-20LX (TCP),
+in real time: a full mppi.py episode, a short sac.py run, and a LiDAR killed / the serial
+device unplugged mid-run (the car stops, the last checkpoint stays, one clear message)."""
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from hardware.emulate import Emulators
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# 250 ms staleness limits: the machine running the tests is shared and loaded
+LENIENT = ["--real-car.scan-timeout", "0.25", "--real-car.sensor-timeout", "0.25"]
+SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
+            "--learning-starts", "20", "--buffer-size", "2000"]
+
+
+@pytest.fixture
+def emu():
+    e = Emulators()
+    yield e
+    e.close()
+
+
+def launch(script, emu, args, cwd):
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--real", *emu.flags,
+                             *LENIENT, *args], cwd=cwd,
+                            env={**os.environ, "PYTHONPATH": ROOT}, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def lines_of(stream):
+    q = queue.Queue()
+    threading.Thread(target=lambda: [q.put(x) for x in stream] + [q.put(None)],
+                     daemon=True).start()
+    return q
+
+
+def assert_stopped(emu):
+    time.sleep(0.2)
+    assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
+    assert abs(emu.car.speed) < 0.06  # stopped (not coasting on the firmware's timeout)
+
+
+def test_mppi_full_episode_on_the_emulated_car(emu, tmp_path):
+    proc = launch("mppi.py", emu, ["--total-episodes", "1", "--env.max-episode-steps", "50"],
+                  tmp_path)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    assert "episode 1/1 return" in out
+    rpm = emu.vesc.commands({"SET_RPM"})
+    assert len(rpm) >= 50 and max(v for _, _, v in rpm) > 0  # it drove
+    assert any(p.startswith("ResetFreeRacingReal-v0__mppi") for p in os.listdir(tmp_path / "runs"))
+    assert_stopped(emu)
+
+
+def test_sac_short_run_on_the_emulated_car(emu, tmp_path):
+    if not os.path.exists(os.path.join(ROOT, "sac.py")):
+        pytest.skip("sac.py not written yet")
+    proc = launch("sac.py", emu, ["--total-episodes", "2", "--env.max-episode-steps", "30",
+                                  *SAC_TINY], tmp_path)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-2000:]
+    assert "episode 2/2" in out and "done: 2 episodes" in out
+    (run,) = os.listdir(tmp_path / "runs")
+    assert os.path.exists(tmp_path / "runs" / run / "checkpoint.pt")
+    assert len(emu.vesc.commands({"SET_RPM"})) >= 40
+    assert_stopped(emu)
+
+
+@pytest.mark.parametrize("loss", ["kill_lidar", "unplug_vesc"])
+def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp_path, loss):
+    if not os.path.exists(os.path.join(ROOT, "sac.py")):
+        pytest.skip("sac.py not written yet")
+    proc = launch("sac.py", emu, ["--total-episodes", "50", "--env.max-episode-steps", "40",
+                                  *SAC_TINY], tmp_path)
+    lines, deadline = lines_of(proc.stdout), time.monotonic() + 120
+    while True:  # wait for the first episode (and its checkpoint), then pull the plug
+        line = lines.get(timeout=max(1.0, deadline - time.monotonic()))
+        assert line is not None, proc.stderr.read()[-2000:]
+        if line.startswith("episode 1/"):
+            break
+    time.sleep(0.3)  # mid-episode 2
+    moving = abs(emu.car.speed)
+    t = time.monotonic()
+    emu.ust.kill() if loss == "kill_lidar" else emu.vesc.unplug()
+    proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert proc.returncode == 1, err[-2000:]
+    assert "Traceback" not in err, err[-2000:]
+    msg = err.strip().splitlines()[-1]
+    assert "lost the car" in msg and "car stopped" in msg and "--resume" in msg, msg
+    assert ("LiDAR" if loss == "kill_lidar" else "VESC") in msg, msg
+    (run,) = os.listdir(tmp_path / "runs")
+    assert os.path.exists(tmp_path / "runs" / run / "checkpoint.pt")
+    if loss == "kill_lidar":  # the VESC is still there: it was braked at once
+        brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
+        print(f"LiDAR killed at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
+        assert brakes[0] - t < 0.3
+        assert_stopped(emu)

@@ -1,0 +1,279 @@
+"""End-to-end runs of sac.py with a tiny budget (20-step episodes, warm-up of 30 steps, batch 16,
+32-wide networks), plus the pieces that can be checked exactly (the tanh-Gaussian log-density,
+the action scaling, the replay buffer)."""
+from __future__ import annotations
+
+import glob
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+import envs  # noqa: E402
+import sac  # noqa: E402
+
+WARMUP = 30
+TINY = ["--env.max-episode-steps", "20", "--learning-starts", str(WARMUP), "--batch-size", "16",
+        "--hidden-dim", "32", "--threads", "1"]
+
+
+def run(cwd, *args, timeout=120):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    return subprocess.run([sys.executable, os.path.join(REPO, "sac.py"), *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def lengths(stdout: str) -> list[int]:
+    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout, re.M)]
+
+
+def load(path):
+    return torch.load(path, weights_only=True)
+
+
+def scalars(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+def fresh_init(seed=1, hidden=32):
+    """The networks as the script builds them after torch.manual_seed (actor, qf1, qf2)."""
+    torch.manual_seed(seed)
+    low, high = np.array([-1.0, -0.4189]), np.array([3.0, 0.4189])
+    actor = sac.Actor(75, 2, hidden, low, high).state_dict()
+    qf1 = sac.SoftQNetwork(75, 2, hidden).state_dict()
+    qf2 = sac.SoftQNetwork(75, 2, hidden).state_dict()
+    return actor, qf1, qf2
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """4 episodes of <= 20 steps, warm-up 30 steps: updates after episodes 2, 3 and 4."""
+    cwd = tmp_path_factory.mktemp("train")
+    p = run(cwd, "--total-episodes", "4", *TINY)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
+    return cwd, run_dir, p.stdout
+
+
+def test_training_updates_between_episodes_with_utd_one(trained):
+    _, run_dir, out = trained
+    ck = load(os.path.join(run_dir, "checkpoint.pt"))
+    lens = lengths(out)
+    assert len(lens) == 4 and ck["episode"] == 4 and ck["global_step"] == sum(lens)
+    assert ck["algo"] == "sac" and (ck["obs_dim"], ck["act_dim"]) == (75, 2)
+    # one update per env step after the warm-up, done after each episode
+    assert ck["num_updates"] == sum(lens) - WARMUP > 0
+    done = np.cumsum(lens)
+    logged = [int(v) for _, v in scalars(run_dir, "losses/num_updates")]
+    assert logged == [int(n - WARMUP) for n in done if n > WARMUP]
+    # every network moved; the targets trail the critics (Polyak, tau = 0.005)
+    actor0, qf10, qf20 = fresh_init()
+    for name, init in (("actor", actor0), ("qf1", qf10), ("qf2", qf20)):
+        assert all(not torch.equal(init[k], ck[name][k]) for k in init if "weight" in k), name
+    for name, init in (("qf1", qf10), ("qf2", qf20)):
+        for k in init:
+            online, target = ck[name][k], ck[f"{name}_target"][k]
+            assert 0 < (target - init[k]).norm() < (online - init[k]).norm()
+    assert ck["log_alpha"].item() != 0.0  # the temperature is tuned from alpha = 1
+    for tag in ("charts/episodic_return", "charts/episodic_length", "charts/collisions",
+                "charts/mean_speed", "charts/reset_steps", "charts/SPS", "charts/update_seconds",
+                "charts/episode", "losses/qf_loss", "losses/actor_loss", "losses/alpha",
+                "losses/alpha_loss", "losses/qf1_values"):
+        assert scalars(run_dir, tag), tag
+    assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4
+
+
+def test_buffer_holds_the_transitions_with_terminated_not_truncated(trained):
+    _, run_dir, out = trained
+    ck = load(os.path.join(run_dir, "checkpoint.pt"))
+    b, lens = ck["buffer"], lengths(out)
+    n = sum(lens)
+    assert b["size"] == n and b["pos"] == n and b["obs"].shape == (n, 75)
+    ends = np.cumsum(lens) - 1
+    term = b["terminated"][:, 0].numpy()
+    # exactly the last step of each collision episode (shorter than 20) is terminated;
+    # a truncation at 20 steps is stored as not terminated (it bootstraps)
+    expected = np.zeros(n)
+    expected[[e for e, L in zip(ends, lens) if L < 20]] = 1.0
+    np.testing.assert_array_equal(term, expected)
+    assert int(term.sum()) == ck["collisions"]
+    assert 20 in lens  # seed 1 has a truncated episode among these
+    # within an episode the next observation is the following step's observation
+    inside = np.setdiff1d(np.arange(n - 1), ends)
+    assert torch.equal(b["next_obs"][inside], b["obs"][inside + 1])
+    # the actions stay in the env's box (warm-up: uniform; then the squashed actor)
+    a = b["actions"].numpy()
+    assert (a >= [-1.0, -0.4189 - 1e-6]).all() and (a <= [3.0, 0.4189 + 1e-6]).all()
+
+
+def test_actor_log_prob_is_the_tanh_gaussian_density():
+    torch.manual_seed(0)
+    low, high = np.array([-2.0, -0.4189]), np.array([2.0, 0.4189])
+    actor = sac.Actor(75, 2, 16, low, high)
+    x = torch.rand(64, 75)
+    torch.manual_seed(3)
+    action, log_prob, mean_action = actor.get_action(x)
+    mean, log_std = actor(x)
+    assert (log_std >= -5).all() and (log_std <= 2).all()
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()),
+        [torch.distributions.TanhTransform(),
+         torch.distributions.AffineTransform(actor.action_bias, actor.action_scale)])
+    ref = dist.log_prob(action.clamp(torch.tensor(low + 1e-4, dtype=torch.float32),
+                                     torch.tensor(high - 1e-4, dtype=torch.float32))).sum(1, keepdim=True)
+    inside = ((action - actor.action_bias).abs() < 0.99 * actor.action_scale).all(1)
+    assert inside.sum() > 32
+    torch.testing.assert_close(log_prob[inside], ref[inside], rtol=1e-3, atol=1e-3)
+    assert (action >= torch.tensor(low, dtype=torch.float32)).all()
+    assert (action <= torch.tensor(high, dtype=torch.float32)).all()
+    torch.testing.assert_close(mean_action, torch.tanh(mean) * actor.action_scale + actor.action_bias)
+
+
+def test_actor_scales_to_the_env_action_box():
+    # without --residual the full command; with it the residual box (+-half the command range)
+    for residual, bias, scale in ((False, [1.0, 0.0], [2.0, 0.4189]), (True, [0.0, 0.0], [2.0, 0.4189])):
+        env = envs.make(envs.EnvConfig(), residual=residual)
+        actor = sac.Actor(75, 2, 8, env.action_space.low, env.action_space.high)
+        np.testing.assert_allclose(actor.action_bias.numpy(), bias, atol=1e-6)
+        np.testing.assert_allclose(actor.action_scale.numpy(), scale, atol=1e-6)
+        with torch.no_grad():  # a huge pre-activation saturates at the box's corners
+            actor.fc_mean.bias.fill_(1e3)
+            _, _, a = actor.get_action(torch.zeros(1, 75))
+        np.testing.assert_allclose(a[0].numpy(), env.action_space.high, atol=1e-5)
+        env.close()
+
+
+def test_replay_buffer_ring_sampling_and_state():
+    rb = sac.ReplayBuffer(5, 3, 2, "cpu")
+    for i in range(7):  # wraps: holds transitions 2..6
+        rb.add(np.full(3, i), np.full(3, i + 1), np.full(2, -i), float(i), i == 6)
+    assert rb.size == 5 and rb.pos == 2
+    assert sorted(rb.rewards[:, 0].tolist()) == [2.0, 3.0, 4.0, 5.0, 6.0]
+    torch.manual_seed(0)
+    o, no, a, r, d = rb.sample(64)
+    assert o.shape == (64, 3) and a.shape == (64, 2) and r.shape == d.shape == (64, 1)
+    torch.testing.assert_close(no, o + 1)  # rows stay together
+    torch.testing.assert_close(d[:, 0], (r[:, 0] == 6).float())
+    assert set(r[:, 0].tolist()) == {2.0, 3.0, 4.0, 5.0, 6.0}
+    rb2 = sac.ReplayBuffer(5, 3, 2, "cpu")
+    rb2.load_state_dict(rb.state_dict())
+    assert (rb2.size, rb2.pos) == (5, 2) and torch.equal(rb2.obs, rb.obs)
+
+
+def test_resume_continues_counters_and_buffer(tmp_path):
+    p = run(tmp_path, "--total-episodes", "2", *TINY)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
+    path = os.path.join(run_dir, "checkpoint.pt")
+    first = load(path)
+    p2 = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p2.returncode == 0, p2.stderr
+    assert "resuming" in p2.stdout and re.search(r"^episode 3/4", p2.stdout, re.M)
+    assert glob.glob(str(tmp_path / "runs" / "*")) == [run_dir]  # same run folder
+    ck = load(path)
+    lens = lengths(p.stdout) + lengths(p2.stdout)
+    assert ck["episode"] == 4 and ck["global_step"] == sum(lens) == ck["buffer"]["size"]
+    assert ck["num_updates"] == sum(lens) - WARMUP
+    assert ck["args"]["hidden_dim"] == 32  # hyperparameters come from the checkpoint
+    n = first["buffer"]["size"]
+    for k in ("obs", "next_obs", "actions", "rewards", "terminated"):
+        assert torch.equal(ck["buffer"][k][:n], first["buffer"][k])
+    assert ck["collisions"] >= first["collisions"]
+    # the episode axis of TensorBoard goes on in the same folder
+    assert [int(v) for _, v in scalars(run_dir, "charts/episode")] == [1, 2, 3, 4]
+    # nothing left to do: a clear error
+    p3 = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")
+    assert "must be larger" in p3.stderr
+
+
+def test_hard_target_update_copies_the_critics(tmp_path):
+    p = run(tmp_path, "--total-episodes", "3", "--tau", "1", "--residual", *TINY)
+    assert p.returncode == 0, p.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["num_updates"] > 0 and ck["args"]["residual"]
+    for name in ("qf1", "qf2"):  # tau = 1: the target is the critic after its last update
+        for k, v in ck[name].items():
+            assert torch.equal(v, ck[f"{name}_target"][k])
+    a = ck["buffer"]["actions"].numpy()  # residual actions live in +-[2, 0.4189]
+    assert (np.abs(a) <= [2.0, 0.4189 + 1e-6]).all() and (a[:, 0] < -1.0).any()
+
+
+def test_eval_is_deterministic_and_learns_nothing(trained, tmp_path):
+    _, run_dir, _ = trained
+    path = os.path.join(run_dir, "checkpoint.pt")
+    before = open(path, "rb").read()
+
+    def mean_return():
+        p = run(tmp_path, "--eval-checkpoint", path, "--eval-episodes", "2",
+                "--env.max-episode-steps", "20")
+        assert p.returncode == 0, p.stderr
+        assert len(re.findall(r"^eval episode \d/2 return", p.stdout, re.M)) == 2
+        return float(re.search(r"eval mean return (-?[\d.]+)", p.stdout).group(1))
+
+    assert mean_return() == mean_return()  # the mean action, a seeded env
+    assert open(path, "rb").read() == before
+    eval_dir = tmp_path / "runs" / f"{os.path.basename(run_dir)}_eval"
+    logged = [v for _, v in scalars(str(eval_dir), "eval/episodic_return")]
+    assert len(logged) == 4 and logged[:2] == logged[2:]  # two evaluations, one folder
+
+
+def test_ctrl_c_saves_and_stops(tmp_path):
+    env = {**os.environ, "PYTHONPATH": REPO}
+    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "sac.py"), "--total-episodes",
+                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("episode 3/"):
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["episode"] >= 3 and ck["global_step"] == ck["buffer"]["size"]
+    assert ck["episode"] == 3 + len(lengths(out))  # the interrupted episode was recorded too
+
+
+def test_bad_input_gives_one_line(tmp_path, trained):
+    torch.save({"algo": "ppo", "obs_dim": 75, "act_dim": 2}, tmp_path / "ppo.pt")
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    ck = os.path.join(trained[1], "checkpoint.pt")
+    cases = [
+        (["--total-episodes", "0"], "--total-episodes must be >= 1"),
+        (["--batch-size", "-3"], "--batch-size must be >= 1"),
+        (["--learning-starts", "-1"], "--learning-starts must be >= 0"),
+        (["--q-lr", "nan"], "--q-lr must be a positive number"),
+        (["--tau", "0"], "--tau must be in (0, 1]"),
+        (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+        (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),  # no such car
+        (["--env.mu", "-1"], "EnvConfig.mu must be > 0"),
+        (["--resume", "missing.pt"], "does not exist"),
+        (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not a sac one"),
+        (["--eval-checkpoint", "junk.pt"], "cannot read checkpoint"),
+        (["--eval-checkpoint", ck, "--env.history", "2"], "observations of size 75"),
+        (["--resume", ck, "--eval-checkpoint", ck], "either --resume or --eval-checkpoint"),
+    ]
+    env = {**os.environ, "PYTHONPATH": REPO}
+    procs = [subprocess.Popen([sys.executable, os.path.join(REPO, "sac.py"), *a], cwd=tmp_path,
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for a, _ in cases]
+    for (a, msg), proc in zip(cases, procs):
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode != 0, a
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and msg in lines[0], (a, err)
+    assert not os.path.exists(tmp_path / "runs")  # nothing was started
