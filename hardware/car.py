@@ -86,7 +86,8 @@ class RealCar:
             self._watchdog.start()  # from now on the VESC is fed brake commands
             self.lidar = hokuyo.HokuyoClient(cfg.lidar_host, cfg.lidar_port,
                                              timeout=cfg.connect_timeout,
-                                             on_error=self._device_error).connect()
+                                             on_error=self._device_error,
+                                             on_drop=self._lidar_drop).connect()
             if not self.lidar.wait_scan(0, cfg.connect_timeout):
                 raise RealCarUnavailable(f"the LiDAR at {cfg.lidar_host}:{cfg.lidar_port} "
                                          f"accepted MD but sent no scan within "
@@ -320,6 +321,10 @@ class RealCar:
             self._error = err
         self._hold_now()
 
+    def _lidar_drop(self, why: str) -> None:
+        """The scan stream broke (the client reconnects): no driving blind meanwhile."""
+        self._hold_now()
+
     def _fault(self, err: CarFault):
         if self._error is None:
             self._error = err
@@ -345,7 +350,8 @@ class RealCar:
         atexit.unregister(self.close)
         if self._old_sigterm is not None:
             try:
-                signal.signal(signal.SIGTERM, self._old_sigterm)
+                if signal.getsignal(signal.SIGTERM) == self._on_sigterm:  # still ours
+                    signal.signal(signal.SIGTERM, self._old_sigterm)
             except ValueError:  # not in the main thread
                 pass
             self._old_sigterm = None

@@ -192,13 +192,16 @@ def to_metres(ranges_mm: np.ndarray, dmin_mm: int, dmax_mm: int) -> np.ndarray:
 class HokuyoClient:
     """UST-20LX over TCP: PP (read the real limits), BM, MD streaming in a reader thread,
     QT on close. Checksums are verified on every line; after ``max_errors`` bad replies in a
-    row it reconnects. ``latest()`` gives the newest scan and when it arrived."""
+    row, or a broken connection, it calls ``on_drop`` and reconnects (``reconnects`` tries);
+    if that fails it calls ``on_error`` with a DeviceLost. ``latest()`` gives the newest scan
+    and when it arrived."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  timeout: float = 1.0, max_errors: int = 5, reconnects: int = 3,
-                 on_error=None):
+                 on_error=None, on_drop=None):
         self.host, self.port, self.timeout = host, port, timeout
         self.max_errors, self.reconnects, self.on_error = max_errors, reconnects, on_error
+        self.on_drop = on_drop  # called when the stream breaks, before reconnecting
         self.params: dict[str, str] = {}
         self.errors = 0            # bad replies seen in total
         self.reconnections = 0
@@ -336,6 +339,8 @@ class HokuyoClient:
                 bad = 0
 
     def _reconnect(self, why: str) -> bool:
+        if self.on_drop is not None and not self._closing.is_set():
+            self.on_drop(why)
         for attempt in range(self.reconnects):
             if self._closing.is_set():
                 return False

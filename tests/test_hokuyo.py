@@ -141,13 +141,16 @@ def test_client_with_replies_split_into_tiny_tcp_pieces():
 
 
 def test_client_reconnects_after_repeated_checksum_errors(ust):
-    client = hokuyo.HokuyoClient("127.0.0.1", ust.port, max_errors=3).connect()
+    drops = []
+    client = hokuyo.HokuyoClient("127.0.0.1", ust.port, max_errors=3,
+                                 on_drop=drops.append).connect()
     assert client.wait_scan(0, 1.0)
     ust.corrupt_next = 3
     deadline = time.monotonic() + 2.0
     while client.reconnections == 0 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert client.reconnections == 1 and client.errors >= 3
+    assert drops == ["3 bad replies in a row"]
     seq = client.latest()[2]
     assert client.wait_scan(seq, 1.0) and client.error is None  # streaming again
     client.close()

@@ -100,5 +100,35 @@ def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp
     if loss == "kill_lidar":  # the VESC is still there: it was braked at once
         brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
         print(f"LiDAR killed at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
-        assert brakes[0] - t < 0.3
+        assert brakes[0] - t < 2 * 0.02  # on the broken connection, not on a stale scan
         assert_stopped(emu)
+
+
+def test_the_emulator_command_prints_the_flags_and_serves_a_car(tmp_path):
+    import envs
+    proc = subprocess.Popen([sys.executable, "-m", "hardware.emulate", "--lidar-port", "0",
+                             "--status-every", "0"], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        lines = lines_of(proc.stdout)
+        while True:
+            line = lines.get(timeout=30)
+            assert line is not None, proc.stderr.read()
+            if line.startswith("flags: "):
+                flags = line.split()[1:]
+                break
+        opts = dict(zip(flags[::2], flags[1::2]))
+        assert set(opts) == {"--real-car.port", "--real-car.lidar-host", "--real-car.lidar-port"}
+        car = envs.real.make_real_car(envs.RealCarConfig(
+            port=opts["--real-car.port"], lidar_host=opts["--real-car.lidar-host"],
+            lidar_port=int(opts["--real-car.lidar-port"]), scan_timeout=0.25,
+            sensor_timeout=0.25), envs.EnvConfig())
+        try:
+            car.start(0)
+            speeds = [car.step(1.0, 0.0).speed for _ in range(25)]
+            assert speeds[-1] > 0.5
+        finally:
+            car.close()
+    finally:
+        proc.terminate()  # SIGTERM: the emulator exits cleanly
+        assert proc.wait(timeout=10) == 0
