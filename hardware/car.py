@@ -27,7 +27,7 @@ import numpy as np
 
 from envs.mdp import Reading
 
-from . import CarFault, DeviceLost, RealCarUnavailable, SensorFault, hokuyo, vesc
+from . import CarFault, RealCarUnavailable, SensorFault, hokuyo, vesc
 
 CONTROL_PERIOD = 0.02   # s, the paper's control period
 REQUEST_LEAD = 0.003    # s before the tick: request VESC values and IMU data

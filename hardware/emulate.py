@@ -346,7 +346,7 @@ class UstEmulator:
         elif cmd.startswith(b"MD") and len(cmd) == 15:
             reply(b"00")
             streaming, laser = line, True
-        elif cmd.startswith(b"GD") and len(cmd) == 10:
+        elif cmd.startswith(b"GD") and len(cmd) == 12:
             reply_scan = self._scan_reply(line, t0).replace(b"\n99b\n", b"\n00P\n", 1)
             self._send(conn, reply_scan)
         else:
@@ -420,9 +420,9 @@ def main() -> None:
             if args.status_every:
                 x, y, _, v, yaw, _, _ = emu.car.sim.state
                 n = len(emu.vesc.log)
+                motor = "TIMEOUT (coasting)" if emu.car.timed_out else emu.car.mode
                 print(f"car x {x:+.2f} y {y:+.2f} yaw {yaw:+.2f} v {v:+.2f} m/s, "
-                      f"{n} VESC commands, motor {'TIMEOUT' if emu.car.timed_out else emu.car.mode}",
-                      flush=True)
+                      f"{n} VESC commands, motor {motor}", flush=True)
     except KeyboardInterrupt:
         pass
     finally:

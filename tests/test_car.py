@@ -163,7 +163,8 @@ def _drive_until_fault(car, steps=100):
 ])
 def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, text):
     emu = Emulators()
-    car = envs.real.make_real_car(config(emu, imu_frozen_ticks=10, stop_timeout=0.3), envs.EnvConfig())
+    car = envs.real.make_real_car(config(emu, imu_frozen_ticks=10, stop_timeout=0.3),
+                                  envs.EnvConfig())
     try:
         car.start(0)
         for _ in range(25):

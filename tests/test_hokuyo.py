@@ -178,3 +178,16 @@ def test_client_refuses_no_sensor_and_a_silent_one():
         with pytest.raises(RealCarUnavailable, match="no reply to QT"):
             hokuyo.HokuyoClient("127.0.0.1", srv.getsockname()[1], timeout=0.3).connect()
         assert time.monotonic() - t < 1.5
+
+
+def test_emulator_answers_single_shot_and_info_commands(ust):
+    with socket.create_connection(("127.0.0.1", ust.port), timeout=1.0) as s:
+        framer, replies = hokuyo.ReplyFramer(), []
+        s.sendall(b"VV\nII\nGD0000108001;tag7\n")
+        while len(replies) < 3:
+            replies += [hokuyo.parse_reply(b) for b in framer.feed(s.recv(65536))]
+    vv, ii, gd = replies
+    assert hokuyo.parse_params(vv)["PROT"] == "SCIP 2.0"
+    assert hokuyo.parse_params(ii)["LASR"] == "OFF"
+    assert gd.echo == b"GD0000108001;tag7" and gd.status == b"00"
+    assert hokuyo.parse_scan(gd).ranges_mm.shape == (1081,)
