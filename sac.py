@@ -97,8 +97,9 @@ class Args:
     alpha: float = 0.2
     """entropy regularization coefficient (fixed; used only with --no-autotune)"""
     autotune: bool = True
-    """automatic tuning of the entropy coefficient from alpha = 1 (log alpha = 0, as in the SAC
-    authors' code), with target entropy -|A|"""
+    """automatic tuning of the entropy coefficient, target entropy -|A|"""
+    alpha_init: float = 1.0
+    """the temperature --autotune starts from (1.0: log alpha = 0, as in the SAC authors' code)"""
     hidden_dim: int = 256
     """width of the two hidden layers of the actor and the critics"""
 
@@ -229,7 +230,8 @@ def load_checkpoint(path: str) -> dict:
     try:  # tensors, numbers, strings and containers only: loading runs no pickled code
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file gets the same one line
-        sys.exit(f"error: cannot read checkpoint {path!r}: {type(e).__name__}: {e}")
+        first = (str(e).strip().splitlines() or [""])[0][:120]
+        sys.exit(f"error: cannot read checkpoint {path!r} ({type(e).__name__}: {first})")
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
         sys.exit(f"error: {path!r} is not a checkpoint of these scripts")
     if ckpt["algo"] != ALGO:
@@ -285,6 +287,8 @@ def check_args(args: Args) -> dict | None:
         bad(f"--tau must be in (0, 1], got {args.tau}")
     if not 0 <= args.alpha < float("inf"):
         bad(f"--alpha must be >= 0, got {args.alpha}")
+    if not 0 < args.alpha_init < float("inf"):
+        bad(f"--alpha-init must be > 0, got {args.alpha_init}")
     if args.cuda and not torch.cuda.is_available():
         bad("--cuda was given but CUDA is not available")
     try:
@@ -363,7 +367,7 @@ def main() -> None:
     q_optimizer = torch.optim.Adam(q_params, lr=args.q_lr)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
     target_entropy = -float(act_dim)  # -|A|
-    log_alpha = torch.tensor([0.0 if args.autotune else float(np.log(max(args.alpha, 1e-8)))],
+    log_alpha = torch.tensor([float(np.log(max(args.alpha_init if args.autotune else args.alpha, 1e-8)))],
                              device=device, requires_grad=True)
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
