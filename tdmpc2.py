@@ -401,11 +401,18 @@ class RunningScale:
     def __init__(self, tau: float, device):
         self.value = torch.ones((), device=device)
         self.tau = tau
-        self.q = torch.tensor([0.05, 0.95], device=device)
+
+    @staticmethod
+    def percentile(sorted_x, p: float):
+        """Linear interpolation between order statistics (no host sync, unlike torch.quantile)."""
+        pos = p * (len(sorted_x) - 1)
+        i, w = int(pos), pos - int(pos)
+        return sorted_x[i] * (1 - w) + sorted_x[min(i + 1, len(sorted_x) - 1)] * w
 
     def update(self, x):
-        lo, hi = torch.quantile(x.detach().flatten().float(), self.q)
-        self.value.lerp_(torch.clamp(hi - lo, min=1.0), self.tau)
+        x = x.detach().flatten().float().sort().values
+        spread = self.percentile(x, 0.95) - self.percentile(x, 0.05)
+        self.value.lerp_(torch.clamp(spread, min=1.0), self.tau)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -520,6 +527,7 @@ class TDMPC2:
         for _ in range(a.iterations):
             if deadline is not None and self.iter_seconds is not None:
                 if time.perf_counter() - start + self.iter_seconds > deadline:
+                    self.iter_seconds *= 0.99  # retried now and then: the CPU may be freer
                     break
             t_iter = time.perf_counter()
             noise = torch.randn(H, S - P, A, device=self.device)
@@ -536,9 +544,9 @@ class TDMPC2:
             if deadline is not None:  # measure the iteration (CUDA: wait for it to finish)
                 if self.device.type == "cuda":
                     torch.cuda.synchronize()
-                dt = time.perf_counter() - t_iter
-                self.iter_seconds = dt if self.iter_seconds is None else (
-                    0.8 * self.iter_seconds + 0.2 * dt)
+                dt = time.perf_counter() - t_iter  # estimate: up at once, down slowly
+                self.iter_seconds = dt if self.iter_seconds is None else max(
+                    dt, 0.9 * self.iter_seconds + 0.1 * dt)
         if done == 0:  # no iteration fits the budget: the policy prior's action
             sample, prior_mean, _ = m.pi(z[:1])
             action = prior_mean[0] if eval_mode else sample[0]
@@ -842,19 +850,19 @@ def evaluate(args: Args, device) -> None:
               f"collisions {collisions}", flush=True)
 
 
-class DeferInterrupt:
-    """Inside `with`: a Ctrl-C only sets .hit (checked between gradient steps, so that the
-    model is never saved half-updated); outside it raises KeyboardInterrupt as usual."""
+class GracefulStop:
+    """The first Ctrl-C only sets .requested, checked after every control step and every
+    update, so that nothing is left half-done; a second one raises KeyboardInterrupt at once."""
 
-    hit = False
+    def __init__(self):
+        self.requested = False
+        signal.signal(signal.SIGINT, self._handler)
 
-    def __enter__(self):
-        self.hit = False
-        self.old = signal.signal(signal.SIGINT, lambda *_: setattr(self, "hit", True))
-        return self
-
-    def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self.old)
+    def _handler(self, *_):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("Ctrl-C: stopping after this step (again: at once)", file=sys.stderr, flush=True)
 
 
 def main() -> None:
@@ -876,6 +884,7 @@ def main() -> None:
             keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
                                                    "capture_video", "resume", "plan_deadline_ms")}
             args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            resolve(args)  # a --real run keeps its default deadline
             check_dims(ckpt, args, args.resume)
             if ckpt["episode"] >= args.total_episodes:
                 raise ValueError(f"{args.resume} already holds {ckpt['episode']} episodes; raise "
@@ -927,10 +936,10 @@ def main() -> None:
 
     centre, half = action_map(env)
     start, start_step, ep_lengths = time.time(), global_step, []
-    interrupted, stop_reason = False, ""
+    stop, hard_stop, device_error = GracefulStop(), False, ""
     try:
         obs, _ = env.reset(seed=args.seed)
-        while episode < args.total_episodes:
+        while episode < args.total_episodes and not stop.requested:
             # --- drive one episode (no learning while the car moves) ---
             ep_obs, ep_act, ep_rew, ep_term = [obs], [], [], []
             ep_return, speed_sum, stats = 0.0, 0.0, PlanStats()
@@ -947,8 +956,10 @@ def main() -> None:
                 ep_term.append(float(terminated))  # a truncation is not a termination
                 ep_return += reward
                 speed_sum += info["speed"]
-                if terminated or truncated:
+                if terminated or truncated or stop.requested:
                     break
+            if not (terminated or truncated):  # Ctrl-C mid-episode: the episode is dropped
+                break
             buffer.add(np.stack(ep_obs), np.stack(ep_act), np.asarray(ep_rew), np.asarray(ep_term))
             length = len(ep_act)
             global_step += length
@@ -958,16 +969,15 @@ def main() -> None:
             misses += stats.misses(args.plan_deadline_ms)
 
             # --- learn while paused: update-to-data ratio 1 once the warm-up is collected ---
+            # (a Ctrl-C stops the updates; the ones left are made up after the next episode)
             t_update, metrics = time.time(), []
             if global_step >= args.seed_steps and len(buffer.starts) > 0:
                 if updates == 0:
                     print(f"warm-up done ({global_step} random steps): {global_step} updates",
                           flush=True)
-                with DeferInterrupt() as pause:
-                    while updates < global_step and not pause.hit:
-                        metrics.append(agent.update(buffer.sample(args.batch_size, device)))
-                        updates += 1
-                interrupted = pause.hit
+                while updates < global_step and not stop.requested:
+                    metrics.append(agent.update(buffer.sample(args.batch_size, device)))
+                    updates += 1
             update_seconds = time.time() - t_update
 
             sps = (global_step - start_step) / max(time.time() - start, 1e-9)
@@ -991,28 +1001,26 @@ def main() -> None:
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {length} collisions {collisions} SPS {sps:.0f} "
                   f"ETA {left / 60:.1f} min{plan}", flush=True)
-            if interrupted:  # Ctrl-C during the updates: the rest are done after the next episode
-                break
-            if episode == args.total_episodes:
-                checkpoint()
-                break
-            obs, info = env.reset()
-            writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
+            if episode < args.total_episodes and not stop.requested:
+                obs, info = env.reset()
+                writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
             checkpoint()
-    except KeyboardInterrupt:  # while driving: the unfinished episode is dropped
-        interrupted = True
+    except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint is kept as it is
+        hard_stop = True
     except envs.RealCarUnavailable as e:  # a lost device mid-run (the car has braked)
-        interrupted, stop_reason = True, f"device error: {e}"
+        device_error = str(e)
     finally:
         env.close()  # stops the car
-        if interrupted:
-            checkpoint()
+        if (stop.requested or device_error) and not hard_stop:
+            checkpoint()  # everything up to the last finished episode (and its updates)
         writer.close()
-    if interrupted:
-        where = f"saved {ckpt_path}" if args.save_model else "nothing saved (--no-save-model)"
-        print(f"interrupted at episode {episode}{' (' + stop_reason + ')' if stop_reason else ''}"
-              f": car stopped, {where}; continue with --resume {ckpt_path}", file=sys.stderr)
-        sys.exit(130 if not stop_reason else 1)
+    if stop.requested or device_error:
+        what = (f"saved {ckpt_path}" if not hard_stop else f"kept the last {ckpt_path}") \
+            if args.save_model else "nothing saved (--no-save-model)"
+        why = f" (device error: {device_error})" if device_error else ""
+        print(f"interrupted at episode {episode}{why}: car stopped, {what}; continue with "
+              f"--resume {ckpt_path}", file=sys.stderr)
+        sys.exit(1 if device_error else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates, {misses} deadline misses in {(time.time() - start) / 60:.1f} min",
           flush=True)

@@ -108,6 +108,16 @@ def test_q_ensemble_is_the_heads_evaluated_one_by_one():
     torch.testing.assert_close(q(x, heads), out[heads])
 
 
+def test_running_scale_is_the_polyak_averaged_percentile_range():
+    x = torch.randn(256, 1) * 30
+    s = tdmpc2.RunningScale(tau=0.01, device="cpu")
+    s.update(x)
+    lo, hi = torch.quantile(x, torch.tensor([0.05, 0.95]))
+    assert s.value.item() == pytest.approx(0.99 + 0.01 * (hi - lo).item(), rel=1e-5)
+    s.update(torch.zeros(256, 1))  # a range below 1 counts as 1
+    assert s.value.item() == pytest.approx(0.99 * (0.99 + 0.01 * (hi - lo).item()) + 0.01)
+
+
 def test_world_model_sizes_and_zero_initialised_heads():
     a = tdmpc2.Args()  # the 5M default
     tdmpc2.validate(a)
