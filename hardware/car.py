@@ -84,10 +84,14 @@ class RealCar:
             self._watchdog = threading.Thread(target=self._watchdog_loop, name="car-watchdog",
                                               daemon=True)
             self._watchdog.start()  # from now on the VESC is fed brake commands
-            self.lidar = hokuyo.HokuyoClient(cfg.lidar_host, cfg.lidar_port,
-                                             timeout=cfg.connect_timeout,
-                                             on_error=self._device_error,
-                                             on_drop=self._lidar_drop).connect()
+            try:
+                self.lidar = hokuyo.HokuyoClient(cfg.lidar_host, cfg.lidar_port,
+                                                 timeout=cfg.connect_timeout,
+                                                 on_error=self._device_error,
+                                                 on_drop=self._lidar_drop).connect()
+            except RealCarUnavailable as e:
+                raise RealCarUnavailable(f"{e}; set --real-car.lidar-host and "
+                                         f"--real-car.lidar-port") from None
             if not self.lidar.wait_scan(0, cfg.connect_timeout):
                 raise RealCarUnavailable(f"the LiDAR at {cfg.lidar_host}:{cfg.lidar_port} "
                                          f"accepted MD but sent no scan within "

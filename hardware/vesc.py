@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import binascii
 import math
+import os
 import struct
 import threading
 import time
@@ -377,7 +378,10 @@ class VescSerial:
             self.ser = serial.Serial(port, baud, timeout=read_timeout,
                                      write_timeout=write_timeout)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise RealCarUnavailable(f"cannot open the VESC serial port {port!r}: {e}") from None
+            why = os.strerror(e.errno) if isinstance(getattr(e, "errno", None), int) else e
+            raise RealCarUnavailable(f"cannot open the VESC serial port {port!r} ({why}); set "
+                                     f"--real-car.port (a dry run without the car: python -m "
+                                     f"hardware.emulate)") from None
         self.decoder = FrameDecoder()
         self.malformed = 0  # frames with a good CRC but a payload we cannot parse
         self.error: DeviceLost | None = None

@@ -251,8 +251,8 @@ DRIVER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("how", ["sigterm", "raise"])
-def test_sigterm_and_an_unhandled_exception_stop_the_car(how, tmp_path):
+@pytest.mark.parametrize("how", ["sigterm", "sigint", "raise"])
+def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
     emu = Emulators()
     try:
         script = tmp_path / "driver.py"
@@ -264,14 +264,16 @@ def test_sigterm_and_an_unhandled_exception_stop_the_car(how, tmp_path):
         time.sleep(0.4)
         moving = emu.car.speed
         t = time.monotonic()
-        if how == "sigterm":
-            proc.send_signal(signal.SIGTERM)
+        if how != "raise":
+            proc.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGINT)
         out, err = proc.communicate(timeout=20)
         assert moving > 0.3
-        brakes = brakes_after(emu, t if how == "sigterm" else 0)
+        brakes = brakes_after(emu, t if how != "raise" else 0)
         assert brakes, err
-        if how == "sigterm":
-            assert "interrupted: SIGTERM received" in out and proc.returncode == 0, err
+        if how != "raise":
+            assert "interrupted" in out and proc.returncode == 0, err
+            assert how == "sigint" or "SIGTERM received" in out
+            print(f"{how}: first brake {1e3 * (brakes[0] - t):.0f} ms after the signal")
             assert brakes[0] - t < 2 * PERIOD
         else:
             assert "the learner crashed" in err and proc.returncode == 1  # atexit stopped it
