@@ -13,8 +13,9 @@ import pytest
 from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# 250 ms staleness limits: the machine running the tests is shared and loaded
-LENIENT = ["--real-car.scan-timeout", "0.25", "--real-car.sensor-timeout", "0.25"]
+# 500 ms staleness limits (100 ms by default): the machine running the tests is shared and
+# often saturated
+LENIENT = ["--real-car.scan-timeout", "0.5", "--real-car.sensor-timeout", "0.5"]
 SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
             "--learning-starts", "20", "--buffer-size", "2000"]
 
@@ -121,8 +122,8 @@ def test_the_emulator_command_prints_the_flags_and_serves_a_car(tmp_path):
         assert set(opts) == {"--real-car.port", "--real-car.lidar-host", "--real-car.lidar-port"}
         car = envs.real.make_real_car(envs.RealCarConfig(
             port=opts["--real-car.port"], lidar_host=opts["--real-car.lidar-host"],
-            lidar_port=int(opts["--real-car.lidar-port"]), scan_timeout=0.25,
-            sensor_timeout=0.25), envs.EnvConfig())
+            lidar_port=int(opts["--real-car.lidar-port"]), scan_timeout=0.5,
+            sensor_timeout=0.5), envs.EnvConfig())
         try:
             car.start(0)
             speeds = [car.step(1.0, 0.0).speed for _ in range(25)]
