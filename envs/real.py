@@ -127,6 +127,15 @@ def make_real_car(cfg: RealCarConfig | None, env_cfg=None):
     """Validate the settings and connect to the car (braked; nothing moves before a step).
     ValueError for a bad setting, RealCarUnavailable when a device does not answer."""
     cfg = (cfg or RealCarConfig()).validate()
+    if env_cfg is not None:  # the MDP's command box must lie inside the car's clamps
+        for name, value, limit, flag in (
+                ("speed_max", env_cfg.speed_max, cfg.speed_limit, "speed-limit"),
+                ("speed_min", -env_cfg.speed_min, cfg.reverse_speed_limit, "reverse-speed-limit"),
+                ("steer_max", env_cfg.steer_max, cfg.steering_limit, "steering-limit")):
+            if value > limit + 1e-9:
+                raise ValueError(f"EnvConfig.{name} ({getattr(env_cfg, name)}) lies beyond "
+                                 f"--real-car.{flag} ({limit}): the car would clamp commands "
+                                 f"the learner believes it sent")
     from hardware.car import RealCar
     car = RealCar(cfg)
     car.connect()

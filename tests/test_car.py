@@ -230,6 +230,9 @@ def test_connecting_to_missing_or_silent_devices_gives_clear_errors(tmp_path):
         assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
     finally:
         emu.close()
+    with pytest.raises(ValueError, match="EnvConfig.speed_max .* --real-car.speed-limit"):
+        envs.real.make_real_car(envs.RealCarConfig(port="/dev/null", speed_limit=2.0),
+                                envs.EnvConfig())
     with pytest.raises(ValueError, match="--real-car.servo-min"):
         envs.RealCarConfig(servo_min=0.9).validate()
     with pytest.raises(ValueError, match="--real-car.odometry-sign"):
