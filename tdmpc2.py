@@ -432,7 +432,10 @@ class TDMPC2:
         self.scale = RunningScale(a.tau, device)
         self.rho = a.rho ** torch.arange(a.horizon + 1, dtype=torch.float32, device=device)
         self.prev_mean = torch.zeros(a.horizon, act_dim, device=device)
-        self.iter_seconds: float | None = None  # running estimate of one MPPI iteration
+        # deadline mode: running estimate of one MPPI iteration's time; when not even one fits,
+        # one is still run ("probe") after probe_in more calls, to notice a freer CPU
+        self.iter_seconds: float | None = None
+        self.probe_every = self.probe_in = 8
 
     # --- learning ---
     def update(self, batch) -> dict:
@@ -523,12 +526,14 @@ class TDMPC2:
         if not t0:
             mean[:-1] = self.prev_mean[1:]  # warm start
         z = z.expand(S, -1)
-        done = 0
+        done, probe = 0, False
         for _ in range(a.iterations):
-            if deadline is not None and self.iter_seconds is not None:
-                if time.perf_counter() - start + self.iter_seconds > deadline:
-                    self.iter_seconds *= 0.99  # retried now and then: the CPU may be freer
+            if deadline is not None and self.iter_seconds is not None and (
+                    time.perf_counter() - start + self.iter_seconds > deadline):
+                if done > 0 or self.probe_in > 0:  # the next iteration would be late: stop
+                    self.probe_in -= done == 0
                     break
+                probe = True  # none has fit for a while: run one to re-measure (see below)
             t_iter = time.perf_counter()
             noise = torch.randn(H, S - P, A, device=self.device)
             actions[:, P:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
@@ -556,7 +561,12 @@ class TDMPC2:
             if not eval_mode:  # exploration noise of the final std
                 action = (action + std[0] * torch.randn(A, device=self.device)).clamp(-1, 1)
         self.prev_mean.copy_(mean)
-        return action.cpu().numpy(), done  # the one host sync
+        action = action.cpu().numpy()  # the one host sync
+        if probe:  # a probe that was late doubles the wait for the next one (at most 1024 calls)
+            late = time.perf_counter() - start > deadline
+            self.probe_every = min(2 * self.probe_every, 1024) if late else 8
+            self.probe_in = self.probe_every
+        return action, done
 
     @torch.inference_mode()
     def act_prior(self, obs: np.ndarray, eval_mode: bool) -> np.ndarray:

@@ -74,12 +74,13 @@ def flops(fn) -> float:
     return float(fc.get_total_flops())
 
 
-def matmul_gflops(device, n: int, k: int, m: int, reps: int = 20) -> float:
+def matmul_gflops(device, n: int, k: int, m: int, reps: int = 20) -> tuple[float, float]:
+    """GFLOP/s of a plain fp32 (n x k) @ (k x m), by wall-clock and by CPU time."""
     a, b = torch.randn(n, k, device=device), torch.randn(k, m, device=device)
     for _ in range(3):
         a @ b
-    wall, _ = timed(lambda: a @ b, reps, device)
-    return 2 * n * k * m / np.median(wall) / 1e9
+    wall, cpu = timed(lambda: a @ b, reps, device)
+    return 2 * n * k * m / np.median(wall) / 1e9, 2 * n * k * m / np.median(cpu) / 1e9
 
 
 def filled_buffer(horizon: int) -> tdmpc2.EpisodeBuffer:
@@ -113,8 +114,15 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     mm = {f"{n}x{k}x{m}": matmul_gflops(device, n, k, m)
           for n, k, m in ((512, 514, 512), (512, 130, 384), (2048, 2048, 2048))}
-    peak = max(mm.values())
-    print("plain fp32 matmul: " + ", ".join(f"{s} {g:.0f} GFLOP/s" for s, g in mm.items()))
+    peak_wall, peak_cpu = max(w for w, _ in mm.values()), max(c for _, c in mm.values())
+    print("plain fp32 matmul GFLOP/s (wall / CPU time): "
+          + ", ".join(f"{s} {w:.0f} / {c:.0f}" for s, (w, c) in mm.items()))
+
+    def rate(f, wall, cpu) -> str:
+        w, c = f / np.median(wall) / 1e9, f / np.median(cpu) / 1e9
+        return (f"{w:.0f} GFLOP/s wall ({w / peak_wall:.0%} of the best matmul), {c:.0f} by CPU "
+                f"time ({c / peak_cpu:.0%})")
+
     obs = np.random.rand(OBS_DIM).astype(np.float32)
     for size in args.sizes:
         a = tdmpc2.Args(model_size=size)
@@ -132,9 +140,8 @@ def main() -> None:
         f = flops(plan)
         wall, cpu = timed(plan, args.plan_calls, device)
         print(f"  planning ({a.iterations} it x {a.num_samples} samples x horizon {a.horizon}): "
-              f"{f / 1e9:.1f} GFLOP/call, {ms(wall)}, CPU {np.median(cpu) * 1e3:.1f} ms -> "
-              f"{f / np.median(wall) / 1e9:.0f} GFLOP/s = {f / np.median(wall) / 1e9 / peak:.0%} "
-              f"of the best matmul")
+              f"{f / 1e9:.1f} GFLOP/call\n    {ms(wall)}, CPU {np.median(cpu) * 1e3:.1f} ms\n"
+              f"    {rate(f, wall, cpu)}")
 
         buf = filled_buffer(a.horizon)
 
@@ -145,9 +152,8 @@ def main() -> None:
             update()
         f = flops(update)
         wall, cpu = timed(update, args.update_calls, device)
-        print(f"  update (batch {a.batch_size}): {f / 1e9:.1f} GFLOP, {ms(wall)}, CPU "
-              f"{np.median(cpu) * 1e3:.1f} ms -> {f / np.median(wall) / 1e9:.0f} GFLOP/s = "
-              f"{f / np.median(wall) / 1e9 / peak:.0%} of the best matmul")
+        print(f"  update (batch {a.batch_size}): {f / 1e9:.1f} GFLOP\n    {ms(wall)}, CPU "
+              f"{np.median(cpu) * 1e3:.1f} ms\n    {rate(f, wall, cpu)}")
 
         for samples in args.deadline_samples:
             d = tdmpc2.Args(model_size=size, plan_deadline_ms=args.deadline_ms,
@@ -164,10 +170,11 @@ def main() -> None:
             for _ in range(5):
                 plan_d()
             iters.clear()
-            wall, _ = timed(plan_d, args.deadline_calls, device)
-            print(f"  deadline {args.deadline_ms:g} ms, {samples} samples: {ms(wall)}, "
-                  f"misses {np.mean(wall * 1e3 > args.deadline_ms):.1%}, iterations "
-                  f"{np.mean(iters):.2f} of {d.iterations} (0 = policy prior only)")
+            wall, cpu = timed(plan_d, args.deadline_calls, device)
+            print(f"  deadline {args.deadline_ms:g} ms, {samples} samples: {ms(wall)}, CPU "
+                  f"{np.median(cpu) * 1e3:.1f} ms\n    misses {np.mean(wall * 1e3 > args.deadline_ms):.1%}"
+                  f", MPPI iterations {np.mean(iters):.2f} of {d.iterations} per call (0: the "
+                  f"policy prior's action)")
 
 
 if __name__ == "__main__":

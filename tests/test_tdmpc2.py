@@ -199,6 +199,10 @@ def test_deadline_always_returns_an_action():
         z = agent.model.encode(torch.as_tensor(obs)[None])
         prior = agent.model.pi(z)[1][0].numpy()
     np.testing.assert_allclose(a, prior, atol=1e-6)
+    # none fits: after 8 more calls one iteration is run anyway, to re-measure; it was late,
+    # so the next probe waits twice as long
+    iters = [agent.plan(obs, t0=False, eval_mode=True)[1] for _ in range(8 + 17)]
+    assert iters == [0] * 7 + [1] + [0] * 16 + [1] and agent.probe_every == 32
     agent.a.plan_deadline_ms = 1e4  # a generous budget: all iterations again
     assert agent.plan(obs, t0=False, eval_mode=True)[1] == 6
 
