@@ -132,10 +132,19 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
     """I(d) of Eq. (2): a scan return inside the footprint capsule (see footprint_circles).
     Only the scan is used, so the real car runs the same function; MPPI's cost map tests
     predicted states against the same capsule."""
-    pts = scan_points(scan)
+    scan = np.asarray(scan, dtype=np.float64)
+    if scan.shape != (SCAN_BEAMS,):
+        raise ValueError(f"scan must have {SCAN_BEAMS} ranges, got shape {scan.shape}")
     offsets, radius = footprint_circles(length, width, margin)
-    dx = pts[:, 0:1] + lidar_x - offsets[None, :]
-    return bool((dx * dx + pts[:, 1:2] ** 2 <= radius * radius).any())
+    reach = lidar_x + offsets[-1] + radius  # no return beyond this can touch the capsule
+    with np.errstate(invalid="ignore"):
+        near = np.flatnonzero((scan < reach) & (scan >= LIDAR_MIN_RANGE))
+    if near.size == 0:
+        return False
+    r = scan[near]
+    px, py = r * SCAN_COS[near] + lidar_x, r * SCAN_SIN[near]
+    dx = px[:, None] - offsets[None, :]
+    return bool((dx * dx + py[:, None] ** 2 <= radius * radius).any())
 
 
 class CostMap:

@@ -123,8 +123,10 @@ class ResetFreeEnv(gym.Env):
         raw = np.concatenate(([reading.speed, reading.yaw_rate, reading.accel_x,
                                reading.accel_y, reading.steering], d, self.base_action))
         self.history.append(np.clip((raw - self._lo) * self._scale, 0.0, 1.0))
-        if self.render_mode is not None and "pose" in self.car.info():
-            self.path.append(self.car.info()["pose"][:2])
+        if self.render_mode is not None:
+            pose = self.car.info().get("pose")
+            if pose is not None:
+                self.path.append(pose[:2])
 
     def _obs(self) -> np.ndarray:
         return np.concatenate(self.history).astype(np.float32)

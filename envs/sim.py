@@ -20,9 +20,8 @@ CONTROL_DT = 0.02  # s, the paper's control period
 PHYSICS_DT = 0.01  # s, F1TENTH-Gym's integration step (two per control period)
 G = 9.81
 
-# Hokuyo UST-20LX: 1081 steps over 270 deg, front step 540, 0.25 deg per step
-SCAN_BEAMS = 1081
-SCAN_ANGLES = (np.arange(SCAN_BEAMS) - 540) * (2 * math.pi / 1440)
+# the UST-20LX's beam geometry is defined once, beside the cost map that reads the scan
+from mppi import SCAN_ANGLES, SCAN_BEAMS, SCAN_COS, SCAN_SIN  # noqa: E402,F401
 
 
 @dataclass(frozen=True)
@@ -107,22 +106,33 @@ def derivatives(s, sv: float, accel: float, mu: float, saturating: bool, p: Vehi
 
 
 def rk4(s, sv, accel, dt, mu, saturating):
-    k1 = derivatives(s, sv, accel, mu, saturating)
-    s2 = tuple(a + 0.5 * dt * b for a, b in zip(s, k1))
-    k2 = derivatives(s2, sv, accel, mu, saturating)
-    s3 = tuple(a + 0.5 * dt * b for a, b in zip(s, k2))
-    k3 = derivatives(s3, sv, accel, mu, saturating)
-    s4 = tuple(a + dt * b for a, b in zip(s, k3))
-    k4 = derivatives(s4, sv, accel, mu, saturating)
-    return tuple(a + dt / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
-                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
+    """One classic Runge-Kutta step with the inputs held (written out: this is the hot path)."""
+    f = derivatives
+    h = 0.5 * dt
+    x0, x1, x2, x3, x4, x5, x6 = s
+    a = f(s, sv, accel, mu, saturating)
+    b = f((x0 + h * a[0], x1 + h * a[1], x2 + h * a[2], x3 + h * a[3], x4 + h * a[4],
+           x5 + h * a[5], x6 + h * a[6]), sv, accel, mu, saturating)
+    c = f((x0 + h * b[0], x1 + h * b[1], x2 + h * b[2], x3 + h * b[3], x4 + h * b[4],
+           x5 + h * b[5], x6 + h * b[6]), sv, accel, mu, saturating)
+    d = f((x0 + dt * c[0], x1 + dt * c[1], x2 + dt * c[2], x3 + dt * c[3], x4 + dt * c[4],
+           x5 + dt * c[5], x6 + dt * c[6]), sv, accel, mu, saturating)
+    w = dt / 6.0
+    return (x0 + w * (a[0] + 2 * b[0] + 2 * c[0] + d[0]), x1 + w * (a[1] + 2 * b[1] + 2 * c[1] + d[1]),
+            x2 + w * (a[2] + 2 * b[2] + 2 * c[2] + d[2]), x3 + w * (a[3] + 2 * b[3] + 2 * c[3] + d[3]),
+            x4 + w * (a[4] + 2 * b[4] + 2 * c[4] + d[4]), x5 + w * (a[5] + 2 * b[5] + 2 * c[5] + d[5]),
+            x6 + w * (a[6] + 2 * b[6] + 2 * c[6] + d[6]))
 
 
 def footprint_hits_wall(x: float, y: float, yaw: float, wall_radius: float,
                         inner_radius: float, p: VehicleParams = P) -> bool:
     """True if the car's rectangle (centred on the CG) touches the outer or the inner wall."""
-    c, s_ = math.cos(yaw), math.sin(yaw)
     hl, hw = p.length / 2, p.width / 2
+    rc = math.hypot(x, y)
+    reach = math.hypot(hl, hw)
+    if rc + reach < wall_radius and (inner_radius <= 0 or rc - reach > inner_radius):
+        return False  # the whole car is within a circle that touches neither wall
+    c, s_ = math.cos(yaw), math.sin(yaw)
     r2 = wall_radius * wall_radius
     for dx, dy in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw)):
         cx, cy = x + c * dx - s_ * dy, y + s_ * dx + c * dy
@@ -137,10 +147,10 @@ def footprint_hits_wall(x: float, y: float, yaw: float, wall_radius: float,
     return False
 
 
-def ray_ranges(px: float, py: float, yaw: float, wall_radius: float, inner_radius: float,
-               angles: np.ndarray = SCAN_ANGLES) -> np.ndarray:
+def ray_ranges(px: float, py: float, yaw: float, wall_radius: float,
+               inner_radius: float) -> np.ndarray:
     """Exact distance from (px, py) along each beam to the first wall (ray-circle)."""
-    cth, sth = np.cos(angles), np.sin(angles)
+    cth, sth = SCAN_COS, SCAN_SIN
     cy, sy = math.cos(yaw), math.sin(yaw)
     ux, uy = cy * cth - sy * sth, sy * cth + cy * sth
     b = px * ux + py * uy
@@ -161,8 +171,6 @@ class SimCar:
     def __init__(self, cfg: EnvConfig):
         self.cfg = cfg.validate()
         self.saturating = cfg.tyre_model == "saturating"
-        self._cos = np.cos(SCAN_ANGLES)
-        self._sin = np.sin(SCAN_ANGLES)
         self.rng = np.random.default_rng()
         self.state = (0.0,) * 7
         self.t = 0.0
