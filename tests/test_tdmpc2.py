@@ -21,6 +21,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 import tdmpc2  # noqa: E402
 
+torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
+
 TINY = ["--model-size", "1", "--enc-dim", "32", "--mlp-dim", "32", "--latent-dim", "16",
         "--num-samples", "32", "--num-elites", "8", "--num-pi-trajs", "4", "--batch-size", "16",
         "--seed-steps", "40", "--env.max-episode-steps", "20", "--threads", "1"]
