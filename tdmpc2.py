@@ -18,7 +18,11 @@ Differences from the official code, all forced by this task or made for the CPU:
   computed (the same numbers: the other heads' outputs are discarded by the official code).
 - --plan-deadline-ms: the MPPI iterations stop when the next one would exceed the budget
   (per-iteration time measured online); an action is always returned, at worst the policy
-  prior's. --real uses it by default (15 ms of the 20 ms control period).
+  prior's. --real uses it by default (15 ms of the 20 ms control period). Calls over the budget
+  are counted (charts/deadline_misses) with the latency (charts/plan_ms_median, _p99).
+- For the CPU: Mish and SimNorm are written out (the same functions; aten::mish and a softmax
+  over groups of 8 are 2-5x slower there); acting runs in inference mode with no host
+  sync but the returned action.
 - Actions live in [-1, 1]^2 and are mapped affinely onto the env's box (a_env = centre + half*a):
   the full command [-1, 3] m/s x [-0.4189, 0.4189] rad, or the residual box with --residual
   (a = 0: the base action, Eq. 4).
@@ -856,8 +860,9 @@ def evaluate(args: Args, device) -> None:
         env.close()
         writer.close()
     if returns:
+        late = f", deadline misses {misses}" if args.plan_deadline_ms is not None else ""
         print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
-              f"collisions {collisions}", flush=True)
+              f"collisions {collisions}{late}", flush=True)
 
 
 class GracefulStop:
