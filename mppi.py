@@ -11,7 +11,6 @@ predicted states live in that frame too.
 Pieces, top to bottom: the LiDAR geometry, the collision indicator, the cost map, the kinematic
 bicycle model, the sampler and update, and the baseline script. numpy only.
 """
-from __future__ import annotations
 
 import math
 import time
@@ -64,6 +63,9 @@ class MPPIConfig:
     reset_dt: float = 0.05
     """s per prediction step in reset mode (in collision now, or within reset_hold solves of
     it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
+    reset_face: float = 0.6
+    """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
+    ends facing open space instead of reversing blind into the wall behind"""
     reset_hold: int = 10
     """solves that reset mode lasts after the last collision (hysteresis)"""
     collision_margin: float = 0.05
@@ -95,6 +97,7 @@ class MPPIConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
         for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
+                     "reset_face",
                      "w_terminal", "lookahead",
                      "collision_margin"):
             v = getattr(self, name)
@@ -295,7 +298,7 @@ class MPPI:
         return xs, ys, yaws, vs, heading, tan_d
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
-                       dt: float | None = None) -> np.ndarray:
+                       dt: float | None = None, reset_mode: bool = False) -> np.ndarray:
         """Predicted cumulative reward of each of the K action sequences, given as (T, 2, K)
         (step, [speed, steering], sample), on the current cost map. Per predicted step, with
         I the footprint capsule touching a lethal cell:
@@ -332,6 +335,8 @@ class MPPI:
         # not on the model's arc: on this floor the car turns far wider than the kinematic
         # model believes, and a planner trusting the arc runs into the wall
         reach = vs[-1] * f32(c.lookahead)
+        if reset_mode:  # recovering: end the plan facing open space, whichever way it drove
+            reach = np.maximum(reach, f32(c.reset_face))
         h = heading[-1]
         tx, ty = xs[-1] + reach * np.cos(h), ys[-1] + reach * np.sin(h)
         o1 = o[:, 0]
@@ -366,7 +371,7 @@ class MPPI:
         np.maximum(actions, self.low.astype(np.float32)[None, :, None], out=actions)
         np.minimum(actions, self.high.astype(np.float32)[None, :, None], out=actions)
         reward = self.rollout_reward(actions, speed, steering,
-                                     c.reset_dt if reset_mode else c.dt)
+                                     c.reset_dt if reset_mode else c.dt, reset_mode)
         # Eq. (5) solved by importance weighting: w ~ exp(R / lambda)
         w = np.exp((reward - reward.max()) / c.temperature)
         w /= w.sum()

@@ -30,7 +30,13 @@ class EnvConfig:
     collision_margin: float = 0.05
     """m added around the car's footprint for the collision indicator I(d)"""
     restart_clear_steps: int = 10
-    """reset-free reset: the state is restartable once I(d) = 0 for this many control steps"""
+    """reset-free reset: the state is restartable once it has been clear (below) for this many
+    consecutive control steps"""
+    restart_free_distance: float = 0.45
+    """clear means I(d) = 0 and no return closer than this (m) within restart_free_angle of
+    straight ahead, so an episode never starts nose to the wall"""
+    restart_free_angle: float = 0.35
+    """half-width (rad) of the sector ahead that must be free to restart (20 degrees)"""
     max_reset_steps: int = 1000
     """give up a reset after this many control steps (20 s); it is reported in info"""
     base_temperature: float = 0.001
@@ -65,6 +71,7 @@ class EnvConfig:
                     "restart_clear_steps", "max_reset_steps", "base_temperature",
                     "base_samples", "mu", "wall_radius", "lidar_max_range", "residual_scale"]
         non_negative = ["w_v", "w_c", "collision_margin", "inner_radius", "lidar_noise",
+                        "restart_free_distance", "restart_free_angle",
                         "imu_noise", "obs_delay", "action_delay"]
         for f in fields(self):
             v = getattr(self, f.name)

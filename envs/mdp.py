@@ -23,6 +23,8 @@ from typing import Callable, Protocol
 import gymnasium as gym
 import numpy as np
 
+from mppi import SCAN_ANGLES
+
 from .config import EnvConfig
 
 
@@ -99,6 +101,7 @@ class ResetFreeEnv(gym.Env):
             self.action_space = gym.spaces.Box(self.cmd_low.astype(np.float32),
                                                self.cmd_high.astype(np.float32))
         self.beams = downsample_indices(cfg.num_beams)
+        self.front = np.flatnonzero(np.abs(SCAN_ANGLES) <= cfg.restart_free_angle)
         self.step_dim = 5 + cfg.num_beams + 2  # v, omega, a_x, a_y, delta, d (n), a_base (2)
         self.observation_space = gym.spaces.Box(0.0, 1.0, (cfg.history * self.step_dim,),
                                                 np.float32)
@@ -128,6 +131,13 @@ class ResetFreeEnv(gym.Env):
             if pose is not None:
                 self.path.append(pose[:2])
 
+    def restartable(self) -> bool:
+        """No collision and nothing close straight ahead (see EnvConfig.restart_*)."""
+        ahead = self.reading.scan[self.front]
+        with np.errstate(invalid="ignore"):
+            blocked = np.any(ahead < self.cfg.restart_free_distance)  # NaN: no return, free
+        return not self.collision and not blocked
+
     def _obs(self) -> np.ndarray:
         return np.concatenate(self.history).astype(np.float32)
 
@@ -153,7 +163,7 @@ class ResetFreeEnv(gym.Env):
             # reset-free: the base policy drives until the state is restartable
             self.history.pop()  # replaced by a fresh reading taken after the pause
             self._observe(self.car.resume())
-            if self.collision:  # after a truncation the state is already restartable
+            if not self.restartable():  # a truncated episode in open space goes straight on
                 clear = 0
                 while clear < self.cfg.restart_clear_steps:
                     if reset_steps >= self.cfg.max_reset_steps:
@@ -164,7 +174,7 @@ class ResetFreeEnv(gym.Env):
                         break
                     self._drive(self.base_action)
                     reset_steps += 1
-                    clear = 0 if self.collision else clear + 1
+                    clear = clear + 1 if self.restartable() else 0
         self.episode_steps = 0
         self.episode_path = []
         info = {"reset_steps": reset_steps, "reset_timeout": timeout,

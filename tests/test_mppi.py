@@ -154,7 +154,7 @@ def test_inconsistent_settings_are_refused():
 
 
 def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
-    env = envs.make(envs.EnvConfig(max_reset_steps=400))
+    env = envs.make(envs.EnvConfig(max_reset_steps=1000))
     env.reset(seed=3)
     steps = []
     for heading in (0.0, 0.4, -0.4):  # head-on and at angles, full speed into the wall
@@ -168,7 +168,8 @@ def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
             _, info = env.reset()
         assert not info["collision"] and not info["reset_timeout"]
         steps.append(info["reset_steps"])
-    assert max(steps) < 400
+    assert max(steps) < 1000  # 20 s
+    print("reset steps", steps)
 
 
 def test_base_policy_interface_takes_a_reading():
