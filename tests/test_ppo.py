@@ -210,7 +210,7 @@ def test_bad_input_gives_one_line(tmp_path):
         (["--total-episodes", "0"], "--total-episodes must be >= 1"),
         (["--num-envs", "0"], "--num-envs must be >= 1"),
         (["--real", "--num-envs", "2"], "--num-envs must be 1"),
-        (["--real"], "--real is not available"),
+        (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),
         (["--resume", "missing.pt"], "does not exist"),
         (["--eval-checkpoint", "sac.pt"], "sac checkpoint, not ppo"),
         (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
