@@ -412,6 +412,7 @@ def _baseline_args():
 
 
 def main() -> None:
+    import os
     import random
     import sys
 
@@ -439,6 +440,7 @@ def main() -> None:
         env = envs.record_video(env, f"runs/{run_name}/videos")
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
+    os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     obs, info = env.reset(seed=args.seed)
     global_step, collisions, start = 0, 0, time.time()
     try:
@@ -455,6 +457,8 @@ def main() -> None:
                 if terminated or truncated:
                     break
             collisions += int(terminated)
+            if "episode_path" in info:
+                np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
             sps = global_step / (time.time() - start)
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)

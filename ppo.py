@@ -426,6 +426,7 @@ def evaluate(args: Args, device) -> None:
     writer.add_text("hyperparameters", envs.hparams_table(args))
     centre, half = action_map(env)
     returns, collisions = [], 0
+    os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     obs, _ = env.reset(seed=args.seed)
     try:
         for k in range(1, args.eval_episodes + 1):
@@ -441,6 +442,8 @@ def evaluate(args: Args, device) -> None:
                     break
             collisions += int(terminated)
             returns.append(ep_return)
+            if "episode_path" in info:  # the eval trajectories (Fig. 5)
+                np.save(f"runs/{run_name}/paths/episode_{k:04d}.npy", info["episode_path"])
             writer.add_scalar("eval/episodic_return", ep_return, k)
             writer.add_scalar("eval/episodic_length", ep_len, k)
             print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} length {ep_len} "

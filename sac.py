@@ -561,6 +561,7 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
     returns = []
+    os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     obs, _ = env.reset(seed=args.seed)
     try:
         for k in range(1, args.eval_episodes + 1):
@@ -571,6 +572,8 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
                 obs, reward, terminated, truncated, info = env.step(a[0].cpu().numpy())
                 ep_return += reward
             returns.append(ep_return)
+            if "episode_path" in info:  # the eval trajectories (Fig. 5)
+                np.save(f"runs/{run_name}/paths/episode_{k:04d}.npy", info["episode_path"])
             writer.add_scalar("eval/episodic_return", ep_return, k)
             print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} "
                   f"collision {bool(terminated)}", flush=True)

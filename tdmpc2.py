@@ -833,6 +833,7 @@ def evaluate(args: Args, device) -> None:
     writer.add_text("hyperparameters", envs.hparams_table(args))
     centre, half = action_map(env)
     returns, collisions, misses = [], 0, 0
+    os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     obs, _ = env.reset(seed=args.seed)
     try:
         for k in range(1, args.eval_episodes + 1):
@@ -847,6 +848,8 @@ def evaluate(args: Args, device) -> None:
             collisions += int(terminated)
             misses += stats.misses(args.plan_deadline_ms)
             returns.append(ep_return)
+            if "episode_path" in info:  # the eval trajectories (Fig. 5)
+                np.save(f"runs/{run_name}/paths/episode_{k:04d}.npy", info["episode_path"])
             writer.add_scalar("eval/episodic_return", ep_return, k)
             writer.add_scalar("eval/episodic_length", ep_len, k)
             stats.log(writer, k, misses)
