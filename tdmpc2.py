@@ -246,25 +246,33 @@ class SimNorm(nn.Module):
         return (e / e.sum(-1, keepdim=True)).flatten(-2)
 
 
+def tanh_softplus(x):
+    """tanh(softplus(x)) = 2 / (1 + q^2) - 1 with q = sigmoid(-x) = 1 / (1 + e^x) (a new tensor)."""
+    q = torch.sigmoid(-x)
+    return q.mul_(q).add_(1).reciprocal_().mul_(2).sub_(1)
+
+
 class MishFn(torch.autograd.Function):
-    """Mish, x tanh(softplus(x)), written as x (2 / (1 + q^2) - 1) with q = sigmoid(-x) (since
-    tanh(log(1 + e^x)) = (1 - q^2) / (1 + q^2)): the same function, and with its derivative
-    written out 2-3x faster on CPU than aten::mish, whose loop is not vectorised."""
+    """Mish, x tanh(softplus(x)), with its derivative written out: the same function, 2-3x
+    faster on CPU than aten::mish, whose loop is not vectorised."""
 
     @staticmethod
     def forward(ctx, x):
-        q = torch.sigmoid(-x)
-        t = (q * q).add_(1).reciprocal_().mul_(2).sub_(1)  # tanh(softplus(x))
-        ctx.save_for_backward(x, q, t)
+        t = tanh_softplus(x)
+        ctx.save_for_backward(x, t)
         return x * t
 
     @staticmethod
     def backward(ctx, g):
-        x, q, t = ctx.saved_tensors
-        return g * torch.addcmul(t, x * (1 - t * t), 1 - q)  # t + x (1 - t^2) sigmoid(x)
+        x, t = ctx.saved_tensors
+        # d/dx x tanh(softplus(x)) = t + x (1 - t^2) sigmoid(x)
+        return g * torch.addcmul(t, x * (1 - t * t), torch.sigmoid(x))
 
 
-mish = MishFn.apply
+def mish(x):
+    if torch.is_grad_enabled():
+        return MishFn.apply(x)
+    return tanh_softplus(x).mul_(x)  # acting: no autograd bookkeeping, in place
 
 
 class Mish(nn.Module):
@@ -385,7 +393,8 @@ class WorldModel(nn.Module):
         x = torch.cat([z, a], -1)
         lead = x.shape[:-1]
         net = self.target_qs if target else self.qs
-        heads = None if kind == "all" else torch.randperm(self.num_q, device=x.device)[:2]
+        heads = None if kind == "all" or self.num_q == 2 else torch.randperm(
+            self.num_q, device=x.device)[:2]
         out = net(x.reshape(-1, x.shape[-1]), heads, detach).unflatten(1, lead)
         if kind == "all":
             return out

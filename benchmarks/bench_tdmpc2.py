@@ -171,10 +171,16 @@ def main() -> None:
                 plan_d()
             iters.clear()
             wall, cpu = timed(plan_d, args.deadline_calls, device)
+            # what one iteration costs: all 6 without a deadline, less the prior-only call
+            d.plan_deadline_ms = None
+            _, full = timed(plan_d, 3, device)
+            d.plan_deadline_ms = args.deadline_ms
+            per_iter = (np.median(full) - np.median(cpu)) / d.iterations
             print(f"  deadline {args.deadline_ms:g} ms, {samples} samples: {ms(wall)}, CPU "
                   f"{np.median(cpu) * 1e3:.1f} ms\n    misses {np.mean(wall * 1e3 > args.deadline_ms):.1%}"
-                  f", MPPI iterations {np.mean(iters):.2f} of {d.iterations} per call (0: the "
-                  f"policy prior's action)")
+                  f", MPPI iterations {np.mean(iters[:args.deadline_calls]):.2f} of "
+                  f"{d.iterations} per call (0: the policy prior's action); one iteration costs "
+                  f"{per_iter * 1e3:.1f} ms CPU")
 
 
 if __name__ == "__main__":
