@@ -92,10 +92,10 @@ def test_sweep_bad_input_is_one_line(tmp_path):
 def test_plot_from_real_runs(swept):
     out, _ = swept
     # a trained policy at inference (Fig. 5): --eval-checkpoint saves its paths too
-    _, ckpt = ckpt_episode(out / "ppo__s1")
-    r = run([f"{REPO}/ppo.py", "--eval-checkpoint", ckpt, "--eval-episodes", "2", *TINY.split()],
-            cwd=out / "ppo__s1")
-    assert r.returncode == 0, r.stdout + r.stderr
+    r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "ppo", "mppi",
+             "--seeds", "1", "--eval", "2", "--args", TINY], cwd=out.parent)
+    assert r.returncode == 0 and "ppo__s1 eval: ok" in r.stdout, r.stdout + r.stderr
+    assert "mppi__s1 eval" not in r.stdout  # nothing to evaluate: no learner
     assert len(glob.glob(f"{out}/ppo__s1/runs/*_eval/paths/episode_*.npy")) == 2
     figs = out.parent / "figs"
     r = run([f"{REPO}/tools/plot.py", str(out), "--out", str(figs), "--smooth", "1"],

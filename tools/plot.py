@@ -43,7 +43,7 @@ def scalars(folder: str) -> dict[str, list]:
     return {tag: acc.Scalars(tag) for tag in acc.Tags()["scalars"]}
 
 
-def load_sweep(sweep: str) -> list[Run]:
+def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
     """Every finished or partial run of a sweep folder (OUT/{method}__s{seed}/runs/{run_name})."""
     runs = []
     for key in sorted(os.listdir(sweep)):
@@ -59,6 +59,8 @@ def load_sweep(sweep: str) -> list[Run]:
         if not ret:
             continue
         done = os.path.join(sweep, key, "done.json")
+        if not partial and not os.path.isfile(done):  # still running or interrupted
+            continue
         seconds = None
         if os.path.isfile(done):
             seconds = json.load(open(done)).get("seconds")
@@ -220,6 +222,8 @@ def main(argv=None) -> int:
     p.add_argument("sweeps", nargs="+", help="sweep folders written by tools/sweep.py")
     p.add_argument("--out", default="docs/figures", help="folder for the PNGs and tables")
     p.add_argument("--wall-radius", type=float, default=1.5, help="arena radius (--env.wall-radius)")
+    p.add_argument("--partial", action="store_true",
+                   help="include runs without done.json (unfinished)")
     p.add_argument("--smooth", type=int, default=5, help="moving-average window of Fig. 3")
     a = p.parse_args(argv)
     for s in a.sweeps:
@@ -231,7 +235,7 @@ def main(argv=None) -> int:
     loaded = {}
     for s in a.sweeps:
         name = os.path.basename(os.path.normpath(s))
-        runs = load_sweep(s)
+        runs = load_sweep(s, a.partial)
         if not runs:
             sys.exit(f"error: no TensorBoard runs with charts/episodic_return under {s}")
         loaded[name] = runs

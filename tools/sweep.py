@@ -57,6 +57,12 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--extra", action="append", default=[], metavar="METHOD=FLAGS",
                    help="extra flags for one method, e.g. --extra 'tdmpc2=--model-size 1' "
                         "(repeatable; a method's base name applies to its -residual variant too)")
+    p.add_argument("--budget", action="append", default=[], metavar="METHOD=EPISODES",
+                   help="another episode budget for one method (and its -residual variant), "
+                        "e.g. --budget tdmpc2=40 (repeatable)")
+    p.add_argument("--eval", type=int, default=0, metavar="EPISODES",
+                   help="instead of training: evaluate every finished learner run that has no "
+                        "eval yet with --eval-checkpoint for this many episodes (Fig. 5)")
     p.add_argument("--print-commands", action="store_true",
                    help="print one shell line per run not yet finished, and exit")
     a = p.parse_args(argv)
@@ -73,6 +79,14 @@ def parse(argv=None) -> argparse.Namespace:
             p.error(f"--extra {e!r}: expected METHOD=FLAGS with METHOD one of {', '.join(METHODS)}")
         extra[m] = shlex.split(flags)
     a.extra = extra
+    budget = {}
+    for e in a.budget:
+        m, sep, n = e.partition("=")
+        if not sep or m.removesuffix("-residual") not in METHODS or not n.isdigit() or int(n) < 1:
+            p.error(f"--budget {e!r}: expected METHOD=EPISODES (>= 1) with METHOD one of "
+                    f"{', '.join(METHODS)}")
+        budget[m] = int(n)
+    a.budget = budget
     if a.out is None:
         a.out = os.path.join("runs", "sweep_gap" if a.gap else "sweep_sim")
     a.out = os.path.abspath(a.out)
@@ -83,10 +97,14 @@ def run_key(method: str, seed: int) -> str:
     return f"{method}__s{seed}"
 
 
+def episodes_of(a: argparse.Namespace, method: str) -> int:
+    return a.budget.get(method, a.budget.get(method.removesuffix("-residual"), a.total_episodes))
+
+
 def command(a: argparse.Namespace, method: str, seed: int) -> list[str]:
     script, own = METHODS[method]
     cmd = [sys.executable, os.path.join(REPO, script), "--seed", str(seed),
-           "--exp-name", method, "--total-episodes", str(a.total_episodes)]
+           "--exp-name", method, "--total-episodes", str(episodes_of(a, method))]
     if script != "mppi.py":  # the baseline has no torch model
         cmd += ["--threads", str(a.threads)]
     cmd += own + (GAP_ARGS if a.gap else []) + shlex.split(a.args)
@@ -117,7 +135,7 @@ def status(a: argparse.Namespace, method: str, seed: int) -> tuple[str, str | No
     if os.path.isfile(os.path.join(folder, DONE)):
         return "done", None
     ckpt, episodes = progress(folder)
-    if episodes >= a.total_episodes:
+    if episodes >= episodes_of(a, method):
         return "done", None
     return ("resume", ckpt) if ckpt else ("new", None)
 
@@ -143,18 +161,49 @@ def run_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, fl
         log.write(f"$ {shlex.join(cmd)}\n")
         log.flush()
         rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env)
-    seconds = time.time() - t0
+    # wall-clock over all the attempts of this run (an interrupted run resumes)
+    elapsed = os.path.join(folder, "elapsed.txt")
+    seconds = time.time() - t0 + (float(open(elapsed).read()) if os.path.isfile(elapsed) else 0)
+    with open(elapsed, "w") as f:
+        f.write(f"{seconds:.1f}")
     if rc == 0:
         with open(os.path.join(folder, DONE), "w") as f:
             json.dump({"command": shlex.join(cmd), "seconds": seconds, "rc": rc,
-                       "method": method, "seed": seed, "total_episodes": a.total_episodes,
+                       "method": method, "seed": seed, "total_episodes": episodes_of(a, method),
                        "gap": a.gap, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, f)
     return run_key(method, seed), rc, seconds
+
+
+def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
+    """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval)."""
+    folder = os.path.join(a.out, run_key(method, seed))
+    ckpt, _ = progress(folder)
+    cmd = command(a, method, seed)[:2] + ["--eval-checkpoint", ckpt, "--eval-episodes",
+                                          str(a.eval), "--seed", str(seed),
+                                          "--threads", str(a.threads)]
+    cmd += (GAP_ARGS if a.gap else []) + shlex.split(a.args)
+    t0 = time.time()
+    with open(os.path.join(folder, "eval_log.txt"), "w") as log:
+        log.write(f"$ {shlex.join(cmd)}\n")
+        log.flush()
+        rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
+                             env=dict(os.environ, PYTHONPATH=REPO))
+    return run_key(method, seed) + " eval", rc, time.time() - t0
 
 
 def main(argv=None) -> int:
     a = parse(argv)
     jobs = [(m, s) for s in a.seeds for m in a.methods]
+    if a.eval:
+        jobs = [(m, s) for m, s in jobs if METHODS[m][0] != "mppi.py"
+                and os.path.isfile(os.path.join(a.out, run_key(m, s), DONE))
+                and not glob.glob(os.path.join(a.out, run_key(m, s), "runs", "*_eval"))]
+        with ThreadPoolExecutor(a.workers) as pool:
+            results = list(pool.map(lambda j: eval_one(a, *j), jobs))
+        for key, rc, sec in results:
+            print(f"{key}: {'ok' if rc == 0 else f'FAILED (rc {rc}), see eval_log.txt'} "
+                  f"in {sec / 60:.1f} min", flush=True)
+        return 1 if any(rc for _, rc, _ in results) else 0
     if a.print_commands:
         for m, s in jobs:
             state, ckpt = status(a, m, s)
