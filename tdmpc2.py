@@ -667,6 +667,7 @@ class EpisodeBuffer:
 def rng_state() -> dict:
     np_state = np.random.get_state(legacy=False)
     return {"random": random.getstate(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_available() else None,
             "numpy": {"key": torch.as_tensor(np_state["state"]["key"].astype(np.int64)),
                       "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
                       "gauss": float(np_state["gauss"])}}
@@ -675,6 +676,8 @@ def rng_state() -> dict:
 def set_rng_state(s: dict) -> None:
     random.setstate((s["random"][0], tuple(s["random"][1]), s["random"][2]))
     torch.set_rng_state(s["torch"].cpu())
+    if s.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state(s["cuda"].cpu())
     n = s["numpy"]
     np.random.set_state({"bit_generator": "MT19937", "has_gauss": n["has_gauss"], "gauss": n["gauss"],
                          "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]}})
