@@ -76,7 +76,7 @@ def test_print_commands(swept):
     assert not any(f"{out}/ppo__s1 " in l or f"{out}/mppi__s1 " in l for l in lines)
     sac = [l for l in lines if "sac.py" in l]
     assert len(sac) == 2 and all("--residual" in l and "--batch-size 32" in l for l in sac)
-    assert all("--env.obs-delay 1" in l and "--env.tyre-model saturating" in l for l in lines)
+    assert all("--env.obs-delay 1" in l and "--env.imu-noise 0.05" in l for l in lines)
     assert any("sac-residual__s2" in l and "--seed 2" in l for l in lines)
     assert not glob.glob(f"{out}/*__s2")  # printing runs nothing
 

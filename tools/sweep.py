@@ -35,9 +35,10 @@ METHODS = {
     "mppi": ("mppi.py", []),
 }
 # the env's sim-to-real gap settings (envs/config.py): late readings and commands, noisier
-# sensors, tyres that saturate at mu * normal load
+# sensors. Not --env.tyre-model saturating: together with these, the MPPI reset policy gets
+# stuck (1000-step resets, episodes that end at their first step); add it with --args.
 GAP_ARGS = ["--env.obs-delay", "1", "--env.action-delay", "1", "--env.lidar-noise", "0.03",
-            "--env.imu-noise", "0.05", "--env.tyre-model", "saturating"]
+            "--env.imu-noise", "0.05"]
 DONE = "done.json"
 
 
