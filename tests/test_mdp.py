@@ -164,7 +164,9 @@ def test_nonfinite_actions_are_replaced_by_the_base_action_and_counted():
 
 
 def test_observations_stay_in_the_unit_box_over_long_random_rollouts():
-    env = make(base=(0.5, 0.0), residual=True, lidar_noise=0.05, imu_noise=0.5)
+    # a reversing stand-in and short resets keep this about driving, not about resetting
+    env = make(base=(-0.5, 0.0), residual=True, lidar_noise=0.05, imu_noise=0.5,
+               max_reset_steps=30)
     env.action_space.seed(0)
     obs, _ = env.reset(seed=0)
     low, high, ends = 1.0, 0.0, 0
