@@ -80,6 +80,8 @@ class RealCarConfig:
     """the LiDAR is mounted upside down (its scan runs clockwise)"""
     connect_timeout: float = 2.0
     """s to wait for each device to answer when connecting"""
+    write_timeout: float = 0.05
+    """s: a VESC port that accepts no bytes for this long counts as lost (the car stops)"""
     stop_timeout: float = 1.5
     """s: on close, brake until the wheels stop, at most this long"""
 
@@ -91,7 +93,7 @@ class RealCarConfig:
                 raise ValueError(f"--real-car.{_flag(f.name)} must be finite, got {v}")
         for name in ("baud", "speed_limit", "erpm_limit", "steering_limit", "brake_current",
                      "watchdog_periods", "scan_timeout", "sensor_timeout", "max_crc_errors",
-                     "connect_timeout", "wheelbase"):
+                     "connect_timeout", "write_timeout", "wheelbase"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"--real-car.{_flag(name)} must be > 0, got "
                                  f"{getattr(self, name)}")

@@ -74,7 +74,8 @@ class RealCar:
             raise RealCarUnavailable("the real car was closed; build a new env")
         cfg = self.cfg
         try:
-            self.vesc = vesc.VescSerial(cfg.port, cfg.baud, on_error=self._device_error)
+            self.vesc = vesc.VescSerial(cfg.port, cfg.baud, write_timeout=cfg.write_timeout,
+                                        on_error=self._device_error)
             self.fw = self.vesc.request(vesc.fw_version(), vesc.FW_VERSION, cfg.connect_timeout)
             if self.fw is None:
                 raise RealCarUnavailable(f"no VESC answers on {cfg.port} (no FW_VERSION reply "
@@ -201,10 +202,13 @@ class RealCar:
             self._fault(e)
 
     def _brake(self) -> None:
-        """Best effort: a lost VESC has already been reported."""
+        """Best effort: a lost VESC is recorded once (``_device_error``) and told nothing more
+        (its firmware coasts it after 1 s)."""
+        if self.vesc is None or self.vesc.error is not None:
+            return
         try:
             self.vesc.send(vesc.set_current_brake(self.cfg.brake_current))
-        except (CarFault, AttributeError):
+        except CarFault:  # the loss is recorded by the on_error callback
             pass
 
     def _hold_now(self) -> None:
@@ -333,12 +337,13 @@ class RealCar:
         if self._error is None:
             self._error = err
         self._hold_now()
-        raise self._error
+        self._raise_fault()
 
     def _raise_fault(self) -> None:
         if self._error is not None:
             self._hold_now()
-            raise self._error
+            # the first fault, raised afresh: no traceback grown by earlier raises, no chain
+            raise type(self._error)(*self._error.args) from None
 
     def _shutdown(self) -> None:
         """Stop the watchdog, send a last brake, QT the LiDAR, close the ports."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import binascii
 import math
 import os
+import select
 import struct
 import threading
 import time
@@ -373,7 +374,7 @@ class VescSerial:
                  write_timeout: float = 0.05, on_error=None):
         import serial  # pyserial, only needed for the real car
         self._serial_mod = serial
-        self.port = port
+        self.port, self.write_timeout = port, write_timeout
         try:
             self.ser = serial.Serial(port, baud, timeout=read_timeout,
                                      write_timeout=write_timeout)
@@ -395,18 +396,40 @@ class VescSerial:
         self._thread.start()
 
     def send(self, data: bytes) -> None:
-        if self.error is not None:
-            raise self.error
+        if self.error is not None:  # a fresh exception: re-raising the stored one would grow
+            raise DeviceLost(str(self.error)) from None  # its traceback on every brake
         try:
             with self._write_lock:
-                self.ser.write(data)
-        except self._serial_mod.SerialTimeoutException:
-            self._fail(DeviceLost(f"VESC on {self.port}: write timed out (device gone?)"))
-            raise self.error from None
+                self._write(data)
+        except (self._serial_mod.SerialTimeoutException, TimeoutError):
+            self._fail(DeviceLost(f"VESC on {self.port}: write timed out after "
+                                  f"{self.write_timeout} s (device gone?)"))
+            raise DeviceLost(str(self.error)) from None
         except (self._serial_mod.SerialException, OSError, TypeError, AttributeError) as e:
             self._fail(DeviceLost(f"VESC on {self.port} lost: {e}"))
-            raise self.error from None
+            raise DeviceLost(str(self.error)) from None
 
+    def _write(self, data: bytes) -> None:
+        """Write all of ``data``; time out only while the port refuses bytes. (pyserial's own
+        timeout counts wall time, even after the bytes went out: a thread descheduled for
+        50 ms on a loaded machine got a false 'write timed out'.)"""
+        fd = getattr(self.ser, "fd", None)
+        if fd is None:  # not a POSIX port
+            self.ser.write(data)
+            return
+        view, deadline = memoryview(data), None
+        while view:
+            try:
+                n = os.write(fd, view)  # pyserial opens the port O_NONBLOCK
+            except BlockingIOError:
+                n = 0
+            if n:
+                view = view[n:]
+                continue
+            now = time.monotonic()
+            deadline = deadline or now + self.write_timeout
+            if now >= deadline or not select.select([], [fd], [], deadline - now)[1]:
+                raise TimeoutError  # the kernel's buffer stayed full: nobody reads
     def latest(self, reply_id: int):
         """(reply, arrival time.monotonic(), seq) of the newest reply of that id, or None."""
         with self._cond:

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import textwrap
 import time
+import traceback
+import tty
 
 import numpy as np
 import pytest
@@ -204,9 +206,48 @@ def test_an_unplugged_vesc_is_a_lost_device():
         emu.vesc.unplug()
         err, took = _drive_until_fault(car)
         assert isinstance(err, DeviceLost) and "VESC" in str(err) and took < 0.2
+        time.sleep(0.3)  # the watchdog keeps trying to brake the dead VESC meanwhile
+        with pytest.raises(DeviceLost) as again:
+            car.step(1.0, 0.0)
+        assert str(again.value) == str(err)  # the first loss, recorded once
+        frames = len(traceback.extract_tb(again.value.__traceback__))
+        assert frames <= 4, traceback.format_exception(again.value)  # not grown by each brake
+        assert again.value.__suppress_context__  # no chain of contexts either
     finally:
         car.close()
         emu.close()
+
+
+def test_a_vesc_write_timeout_only_when_the_port_takes_no_bytes(monkeypatch):
+    from hardware import vesc
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    lost = []
+    port = vesc.VescSerial(os.ttyname(slave), write_timeout=0.05, on_error=lost.append)
+    try:
+        write = os.write
+
+        def descheduled_write(fd, data):  # a loaded machine: 100 ms before the write runs
+            time.sleep(0.1)
+            return write(fd, data)
+
+        monkeypatch.setattr(os, "write", descheduled_write)
+        port.send(vesc.set_current_brake(20.0))  # the bytes went out: not a lost device
+        monkeypatch.setattr(os, "write", write)
+        assert os.read(master, 100) == vesc.set_current_brake(20.0) and not lost
+        t = time.monotonic()
+        with pytest.raises(DeviceLost, match="write timed out"):  # nobody reads the pty
+            for _ in range(1000):
+                port.send(bytes(1000))
+        assert time.monotonic() - t < 1.0 and len(lost) == 1
+        for _ in range(3):  # later sends: the same loss, reported once, a short traceback
+            with pytest.raises(DeviceLost, match="write timed out") as e:
+                port.send(b"x")
+            assert len(traceback.extract_tb(e.value.__traceback__)) == 2 and len(lost) == 1
+    finally:
+        port.close()
+        os.close(master)
+        os.close(slave)
 
 
 def test_connecting_to_missing_or_silent_devices_gives_clear_errors(tmp_path):
