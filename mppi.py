@@ -441,9 +441,9 @@ def main() -> None:
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
-    obs, info = env.reset(seed=args.seed)
-    global_step, collisions, start = 0, 0, time.time()
+    global_step, collisions, start, episode, lost = 0, 0, time.time(), 0, None
     try:
+        obs, info = env.reset(seed=args.seed)
         for episode in range(1, args.total_episodes + 1):
             ep_return, ep_len, speed_sum = 0.0, 0, 0.0
             while True:
@@ -474,9 +474,16 @@ def main() -> None:
                   f"ETA {left / 60:.1f} min", flush=True)
     except KeyboardInterrupt:
         print("interrupted: stopping the car", file=sys.stderr)
+    except envs.RealCarUnavailable as e:  # a lost device (the car has braked)
+        lost = e
     finally:
-        env.close()
+        try:
+            env.close()
+        except envs.RealCarUnavailable as e:
+            lost = lost or e
         writer.close()
+    if lost is not None:
+        sys.exit(f"error: lost the car ({lost}) at episode {episode}: car stopped")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -427,8 +428,8 @@ def evaluate(args: Args, device) -> None:
     centre, half = action_map(env)
     returns, collisions = [], 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
-    obs, _ = env.reset(seed=args.seed)
     try:
+        obs, _ = env.reset(seed=args.seed)
         for k in range(1, args.eval_episodes + 1):
             ep_return, ep_len = 0.0, 0
             while True:
@@ -543,7 +544,9 @@ def main() -> None:
 
     ep: list = [None] * args.num_envs
     start, start_step, ep_lengths = time.time(), global_step, []
-    in_update, interrupted = False, False
+    in_update, interrupted, lost = False, False, ""
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
     try:
         for i, env in enumerate(cars):
             first, _ = env.reset(seed=args.seed + i)
@@ -637,18 +640,23 @@ def main() -> None:
                 checkpoint()
     except KeyboardInterrupt:
         interrupted = True
+    except envs.RealCarUnavailable as e:  # a lost device (the car has braked)
+        lost = f"lost the car ({e})"
     finally:
         for env in cars:
-            env.close()  # stops the car
-        if interrupted and not in_update:
+            try:
+                env.close()  # stops the car
+            except envs.RealCarUnavailable as e:
+                lost = lost or f"lost the car ({e})"
+        if (interrupted or lost) and not in_update:
             checkpoint()  # unfinished episodes are dropped; the rollout keeps whole ones
         writer.close()
-    if interrupted:
+    if interrupted or lost:
         where = (f"checkpoint {ckpt_path} kept from the last finished episode" if in_update
                  else f"saved {ckpt_path}") if args.save_model else "nothing saved (--no-save-model)"
-        print(f"interrupted at episode {episode}: car stopped, {where}; continue with "
-              f"--resume {ckpt_path}", file=sys.stderr)
-        sys.exit(130)
+        print(f"{'error: ' + lost if lost else 'interrupted'} at episode {episode}: car stopped, "
+              f"{where}; continue with --resume {ckpt_path}", file=sys.stderr)
+        sys.exit(1 if lost else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates in {(time.time() - start) / 60:.1f} min", flush=True)
 

@@ -410,20 +410,21 @@ def main() -> None:
             "rng": {"python": random.getstate(), "numpy": numpy_rng_state(),
                     "torch": torch.get_rng_state()}})
 
-    # Ctrl-C: the first one ends the episode here and saves (the loop checks `stop`); a second
-    # one raises KeyboardInterrupt at once.
+    # Ctrl-C or SIGTERM: the first one ends the episode here and saves (the loop checks `stop`);
+    # a second one raises KeyboardInterrupt at once.
     stop = {"why": None}
 
-    def on_sigint(signum, frame):
-        stop["why"] = "interrupted"
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    def on_signal(signum, frame):
+        stop["why"] = "interrupted" + (" (SIGTERM)" if signum == signal.SIGTERM else "")
+        signal.signal(signum, signal.default_int_handler)
 
-    signal.signal(signal.SIGINT, on_sigint)
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
 
-    # a new seed per (re)start: the sim restarts the car at its initial pose with fresh noise
-    obs, _ = env.reset(seed=args.seed + episode)
     start_time, start_step, start_episode = time.time(), global_step, episode
     try:
+        # a new seed per (re)start: the sim restarts the car at its initial pose with fresh noise
+        obs, _ = env.reset(seed=args.seed + episode)
         while episode < args.total_episodes and stop["why"] is None:
             episode += 1
             # ---- drive one episode: no learning while the car moves ----
@@ -543,14 +544,21 @@ def main() -> None:
                   f"ETA {eta / 60:.1f} min", flush=True)
     except KeyboardInterrupt:  # the second Ctrl-C
         stop["why"] = "interrupted twice (not saved after the last checkpoint)"
+    except envs.RealCarUnavailable as e:  # the first reset, or anywhere outside a step
+        stop["why"] = f"lost the car ({e})"
     finally:
-        env.close()  # stops the car
+        try:
+            env.close()  # stops the car
+        except envs.RealCarUnavailable as e:
+            stop["why"] = stop["why"] or f"lost the car ({e})"
         writer.close()
     if stop["why"] is not None:
         saved = (f"; continue with --resume {ckpt_path}" if args.save_model and os.path.exists(ckpt_path)
                  else "; nothing saved")
-        print(f"{stop['why']} at episode {episode}: car stopped{saved}", file=sys.stderr)
-        sys.exit(130 if stop["why"].startswith("interrupted") else 1)
+        lost = stop["why"].startswith("lost")
+        print(f"{'error: ' if lost else ''}{stop['why']} at episode {episode}: car stopped{saved}",
+              file=sys.stderr)
+        sys.exit(1 if lost else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions"
           + (f"; checkpoint {ckpt_path}" if args.save_model else ""))
 
@@ -562,8 +570,9 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
     writer.add_text("hyperparameters", envs.hparams_table(args))
     returns = []
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
-    obs, _ = env.reset(seed=args.seed)
+    lost = None
     try:
+        obs, _ = env.reset(seed=args.seed)
         for k in range(1, args.eval_episodes + 1):
             ep_return, terminated, truncated = 0.0, False, False
             while not (terminated or truncated):
@@ -581,11 +590,18 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
                 obs, _ = env.reset()
     except KeyboardInterrupt:
         print("interrupted: stopping the car", file=sys.stderr)
+    except envs.RealCarUnavailable as e:
+        lost = e
     finally:
-        env.close()
+        try:
+            env.close()
+        except envs.RealCarUnavailable as e:
+            lost = lost or e
         writer.close()
     if returns:
         print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes")
+    if lost is not None:
+        sys.exit(f"error: lost the car ({lost}): car stopped")
 
 
 if __name__ == "__main__":

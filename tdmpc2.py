@@ -846,8 +846,8 @@ def evaluate(args: Args, device) -> None:
     centre, half = action_map(env)
     returns, collisions, misses = [], 0, 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
-    obs, _ = env.reset(seed=args.seed)
     try:
+        obs, _ = env.reset(seed=args.seed)
         for k in range(1, args.eval_episodes + 1):
             ep_return, ep_len, stats = 0.0, 0, PlanStats()
             while True:
@@ -881,18 +881,21 @@ def evaluate(args: Args, device) -> None:
 
 
 class GracefulStop:
-    """The first Ctrl-C only sets .requested, checked after every control step and every
-    update, so that nothing is left half-done; a second one raises KeyboardInterrupt at once."""
+    """The first Ctrl-C (or SIGTERM) only sets .requested, checked after every control step and
+    every update, so that nothing is left half-done; a second one raises KeyboardInterrupt at
+    once."""
 
     def __init__(self):
         self.requested = False
         signal.signal(signal.SIGINT, self._handler)
+        signal.signal(signal.SIGTERM, self._handler)
 
-    def _handler(self, *_):
+    def _handler(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print("Ctrl-C: stopping after this step (again: at once)", file=sys.stderr, flush=True)
+        what = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+        print(f"{what}: stopping after this step (again: at once)", file=sys.stderr, flush=True)
 
 
 def main() -> None:
@@ -1040,15 +1043,18 @@ def main() -> None:
     except envs.RealCarUnavailable as e:  # a lost device mid-run (the car has braked)
         device_error = str(e)
     finally:
-        env.close()  # stops the car
+        try:
+            env.close()  # stops the car
+        except envs.RealCarUnavailable as e:
+            device_error = device_error or str(e)
         if (stop.requested or device_error) and not hard_stop:
             checkpoint()  # everything up to the last finished episode (and its updates)
         writer.close()
     if stop.requested or device_error:
         what = (f"saved {ckpt_path}" if not hard_stop else f"kept the last {ckpt_path}") \
             if args.save_model else "nothing saved (--no-save-model)"
-        why = f" (device error: {device_error})" if device_error else ""
-        print(f"interrupted at episode {episode}{why}: car stopped, {what}; continue with "
+        why = f"error: lost the car ({device_error})" if device_error else "interrupted"
+        print(f"{why} at episode {episode}: car stopped, {what}; continue with "
               f"--resume {ckpt_path}", file=sys.stderr)
         sys.exit(1 if device_error else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "

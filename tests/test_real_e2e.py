@@ -13,9 +13,10 @@ import pytest
 from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# 500 ms staleness limits (100 ms by default): the machine running the tests is shared and
-# often saturated
-LENIENT = ["--real-car.scan-timeout", "0.5", "--real-car.sensor-timeout", "0.5"]
+# 500 ms staleness and write limits (100 / 50 ms by default): the machine running the tests is
+# shared and often saturated
+LENIENT = ["--real-car.scan-timeout", "0.5", "--real-car.sensor-timeout", "0.5",
+           "--real-car.write-timeout", "0.5"]
 SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
             "--learning-starts", "20", "--buffer-size", "2000"]
 
@@ -103,6 +104,49 @@ def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp
         print(f"LiDAR killed at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
         assert brakes[0] - t < 2 * 0.02  # on the broken connection, not on a stale scan
         assert_stopped(emu)
+
+
+def wait_for_episode(proc, k, timeout=120):
+    lines, deadline = lines_of(proc.stdout), time.monotonic() + timeout
+    while True:
+        line = lines.get(timeout=max(1.0, deadline - time.monotonic()))
+        assert line is not None, proc.stderr.read()[-2000:]
+        if line.startswith(f"episode {k}/"):
+            return
+
+
+def test_mppi_losing_the_vesc_mid_run_is_one_error_line(emu, tmp_path):
+    proc = launch("mppi.py", emu, ["--total-episodes", "50", "--env.max-episode-steps", "40"],
+                  tmp_path)
+    wait_for_episode(proc, 1)
+    time.sleep(0.3)
+    emu.vesc.unplug()
+    proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert proc.returncode == 1 and "Traceback" not in err, err[-2000:]
+    (msg,) = err.strip().splitlines()
+    assert msg.startswith("error: lost the car") and "VESC" in msg and "car stopped" in msg, msg
+
+
+def test_sigterm_saves_and_stops_the_car_like_a_first_ctrl_c(emu, tmp_path):
+    if not os.path.exists(os.path.join(ROOT, "sac.py")):
+        pytest.skip("sac.py not written yet")
+    proc = launch("sac.py", emu, ["--total-episodes", "50", "--env.max-episode-steps", "40",
+                                  *SAC_TINY], tmp_path)
+    wait_for_episode(proc, 1)
+    time.sleep(0.3)  # mid-episode 2
+    proc.terminate()
+    proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
+    msg = err.strip().splitlines()[-1]
+    assert "interrupted (SIGTERM) at episode 2" in msg and "twice" not in msg, msg
+    assert "car stopped" in msg and "--resume" in msg, msg
+    import torch
+    (run,) = os.listdir(tmp_path / "runs")
+    ck = torch.load(tmp_path / "runs" / run / "checkpoint.pt", weights_only=True)
+    assert ck["episode"] == 2  # the interrupted episode was saved, as on a first Ctrl-C
+    assert_stopped(emu)
 
 
 def test_the_emulator_command_prints_the_flags_and_serves_a_car(tmp_path):
