@@ -951,7 +951,8 @@ def main() -> None:
     if args.capture_video:
         env = envs.record_video(env, f"{run_dir}/videos")
     from torch.utils.tensorboard import SummaryWriter
-    writer = SummaryWriter(run_dir, purge_step=global_step if ckpt is not None else None)
+    # on --resume, drop events logged after the checkpoint (an episode that was not saved)
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt is not None else None)
     if ckpt is None:
         writer.add_text("hyperparameters", envs.hparams_table(args))
     print(f"{run_name}: {sum(p.numel() for p in agent.model.parameters() if p.requires_grad):,} "

@@ -6,6 +6,7 @@ from __future__ import annotations
 import glob
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -252,10 +253,9 @@ def test_resume_continues_counters_and_buffer(trained, tmp_path):
     _, run_dir, out = trained
     src = os.path.join(run_dir, "checkpoint.pt")
     first = load(src)
-    # resume a copy, from another folder: the run folder is the checkpoint's run name
+    # resume a copy of the run folder, from another working folder
+    shutil.copytree(run_dir, tmp_path / "runs" / os.path.basename(run_dir))
     path = tmp_path / "runs" / os.path.basename(run_dir) / "checkpoint.pt"
-    path.parent.mkdir(parents=True)
-    path.write_bytes(open(src, "rb").read())
     p = run(tmp_path, "--resume", str(path), "--total-episodes", "5", "--batch-size", "999")
     assert p.returncode == 0, p.stderr
     assert "resuming" in p.stdout and re.search(r"^episode 5/5", p.stdout, re.M)
@@ -266,6 +266,8 @@ def test_resume_continues_counters_and_buffer(trained, tmp_path):
     assert ck["buffer"]["lengths"][:4] == first["buffer"]["lengths"]
     n = sum(first["buffer"]["lengths"])
     assert torch.equal(ck["buffer"]["obs"][:n], first["buffer"]["obs"])
+    # TensorBoard keeps the checkpointed episodes and adds the new one
+    assert len(scalars(str(path.parent), "charts/episodic_return")) == 5
     p2 = run(tmp_path, "--resume", str(path), "--total-episodes", "5")
     assert p2.returncode != 0 and p2.stderr.strip().startswith("error:")
     assert "raise --total-episodes" in p2.stderr
