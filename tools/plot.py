@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LAST = 20  # episodes averaged in the table (the paper's last-20 mean)
+COLORS = {"ppo": "tab:blue", "ppo-residual": "tab:cyan", "sac": "tab:red",
+          "sac-residual": "tab:orange", "tdmpc2": "tab:green", "tdmpc2-residual": "tab:olive"}
 
 
 @dataclass
@@ -109,7 +111,7 @@ def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> Non
             k = np.ones(smooth) / smooth
             y = np.stack([np.convolve(row, k, mode="valid") for row in y])
         x = np.arange(1, y.shape[1] + 1) + (smooth - 1 if smooth > 1 and n >= smooth else 0)
-        line, = ax.plot(x, y.mean(0), label=f"{m} ({len(rs)} seeds)")
+        line, = ax.plot(x, y.mean(0), color=COLORS.get(m), label=f"{m} ({len(rs)} seeds)")
         ax.fill_between(x, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
     if "mppi" in groups:
         v = np.mean([r.returns.mean() for r in groups["mppi"]])
