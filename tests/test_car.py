@@ -100,15 +100,27 @@ def test_commands_are_clamped_and_nan_brakes(rig):
 def test_watchdog_brakes_within_two_control_periods_when_the_learner_stalls(rig):
     emu, car = rig
     car.start(0)
+    # when the host sent each command (the emulator's arrival times lag by however late its
+    # thread gets to read them on a loaded machine)
+    from hardware import vesc
+    sent, send = [], car.vesc.send
+
+    def logged_send(data):
+        t = time.monotonic()
+        send(data)
+        sent.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
+
+    car.vesc.send = logged_send
     latencies = []
     for _ in range(5):
         for _ in range(5):
             car.step(1.0, 0.0)
         time.sleep(0.15)  # the learner stalls
-        last_rpm = emu.vesc.commands({"SET_RPM"})[-1][0]
-        brakes = brakes_after(emu, last_rpm)
+        last_rpm = [t for t, c in sent if c == vesc.SET_RPM][-1]
+        brakes = [t for t, c in sent if c == vesc.SET_CURRENT_BRAKE and t > last_rpm]
         latencies.append(brakes[0] - last_rpm)
         assert np.diff(brakes).max() < 0.1  # and keeps braking every period
+        assert brakes_after(emu, last_rpm)  # which reached the VESC
     print(f"watchdog brake latency after the last command: "
           f"{1e3 * min(latencies):.1f}-{1e3 * max(latencies):.1f} ms")
     assert max(latencies) < 2 * PERIOD
@@ -140,6 +152,10 @@ def test_close_brakes_until_the_wheels_stop(rig):
     assert abs(emu.car.speed) < 0.06
     assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
     car.close()  # idempotent
+    for _ in range(100):  # the emulator's thread reads the QT when it gets the CPU
+        if list(emu.ust.commands)[-1] == b"QT":
+            break
+        time.sleep(0.01)
     assert b"QT" == list(emu.ust.commands)[-1]
 
 
