@@ -131,8 +131,10 @@ def test_watchdog_brakes_within_two_control_periods_when_the_learner_stalls(rig)
 def test_hold_brakes_to_a_standstill_and_resume_reads_afresh(rig):
     emu, car = rig
     car.start(0)
-    for _ in range(20):
+    for _ in range(100):  # the emulated physics runs in real time, slower on a loaded machine
         car.step(1.5, 0.0)
+        if emu.car.speed > 1.0:
+            break
     assert emu.car.speed > 1.0
     car.hold()
     time.sleep(0.5)
