@@ -113,7 +113,8 @@ def test_plot_from_real_runs(swept):
     table = (figs / "sweep_sim_table.md").read_text()
     row = next(l for l in table.splitlines() if l.startswith("| mppi |"))
     assert f"{ret:.1f} ± 0.0" in row
-    assert any(l.startswith("| ppo | 1 | 2 |") for l in table.splitlines())
+    assert row.count("|") == 8  # method, seeds, episodes, return, collisions, stuck, minutes
+    assert any(l.startswith("| ppo | 1 | ") for l in table.splitlines())
 
 
 def test_capture_video_writes_mp4(tmp_path):

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LAST = 20  # episodes averaged in the table (the paper's last-20 mean)
+STUCK = 1000  # envs.EnvConfig.max_reset_steps (default): a reset that gave up
 COLORS = {"ppo": "tab:blue", "ppo-residual": "tab:cyan", "sac": "tab:red",
           "sac-residual": "tab:orange", "tdmpc2": "tab:green", "tdmpc2-residual": "tab:olive"}
 
@@ -34,6 +35,7 @@ class Run:
     steps: np.ndarray  # global env step at each episode's end
     collisions: int  # cumulative terminated episodes at the end
     seconds: float  # wall-clock of the run
+    stuck_resets: int  # resets that hit the reset policy's step cap (the car never got free)
     eval_folders: list[str] = field(default_factory=list)
 
 
@@ -69,9 +71,10 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
         if seconds is None:  # from the event times (first to last scalar)
             seconds = ret[-1].wall_time - min(v[0].wall_time for v in s.values())
         coll = s.get("charts/collisions", [])
+        resets = [e.value for e in s.get("charts/reset_steps", [])]
         runs.append(Run(method, int(seed), tb[-1], np.array([e.value for e in ret]),
                         np.array([e.step for e in ret]), int(coll[-1].value) if coll else 0,
-                        float(seconds), [d for d in sorted(glob.glob(
+                        float(seconds), sum(r >= STUCK for r in resets), [d for d in sorted(glob.glob(
                             os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)]))
     return runs
 
@@ -86,14 +89,15 @@ def by_method(runs: list[Run]) -> dict[str, list[Run]]:
 def table(runs: list[Run], title: str) -> str:
     rows = [f"### {title}", "",
             f"| method | seeds | episodes | return, last {LAST} episodes (mean ± std over seeds) "
-            f"| collisions (mean over seeds) | wall-clock per run, min |",
-            "|---|---|---|---|---|---|"]
+            f"| collisions (mean over seeds) | stuck resets (sum) | wall-clock per run, min |",
+            "|---|---|---|---|---|---|---|"]
     for m, rs in by_method(runs).items():
         last = [r.returns[-LAST:].mean() for r in rs]
         eps = sorted({len(r.returns) for r in rs})
         rows.append(f"| {m} | {','.join(str(r.seed) for r in rs)} | "
                     f"{'/'.join(map(str, eps))} | {np.mean(last):.1f} ± {np.std(last):.1f} | "
                     f"{np.mean([r.collisions for r in rs]):.1f} | "
+                    f"{sum(r.stuck_resets for r in rs)} | "
                     f"{np.mean([r.seconds for r in rs]) / 60:.1f} |")
     return "\n".join(rows) + "\n"
 
