@@ -16,25 +16,12 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
+from script_runs import lengths, load, run_script, scalars  # noqa: E402
 import envs  # noqa: E402
 import ppo  # noqa: E402
 
 TINY = ["--env.max-episode-steps", "20", "--num-steps", "30", "--minibatch-size", "16",
         "--update-epochs", "2", "--threads", "1"]
-
-
-def run(cwd, *args, timeout=120):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    return subprocess.run([sys.executable, os.path.join(REPO, "ppo.py"), *args], cwd=cwd,
-                          env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def lengths(stdout: str) -> list[int]:
-    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout, re.M)]
-
-
-def load(path):
-    return torch.load(path, weights_only=True)
 
 
 def fresh_init(seed=1):
@@ -50,11 +37,8 @@ def fresh_init(seed=1):
     return init
 
 
-def scalars(run_dir, tag):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(run_dir)
-    acc.Reload()
-    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+def run(cwd, *args, timeout=120):
+    return run_script("ppo.py", cwd, *args, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ the action scaling, the replay buffer)."""
 from __future__ import annotations
 
 import glob
-import math
 import os
 import re
 import signal
@@ -17,33 +16,13 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
+from script_runs import lengths, load, run_script, scalars  # noqa: E402
 import envs  # noqa: E402
 import sac  # noqa: E402
 
 WARMUP = 30
 TINY = ["--env.max-episode-steps", "20", "--learning-starts", str(WARMUP), "--batch-size", "16",
         "--hidden-dim", "32", "--threads", "1"]
-
-
-def run(cwd, *args, timeout=120):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    return subprocess.run([sys.executable, os.path.join(REPO, "sac.py"), *args], cwd=cwd,
-                          env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def lengths(stdout: str) -> list[int]:
-    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout, re.M)]
-
-
-def load(path):
-    return torch.load(path, weights_only=True)
-
-
-def scalars(run_dir, tag):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(run_dir)
-    acc.Reload()
-    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
 
 
 def fresh_init(seed=1, hidden=32):
@@ -54,6 +33,10 @@ def fresh_init(seed=1, hidden=32):
     qf1 = sac.SoftQNetwork(75, 2, hidden).state_dict()
     qf2 = sac.SoftQNetwork(75, 2, hidden).state_dict()
     return actor, qf1, qf2
+
+
+def run(cwd, *args, timeout=120):
+    return run_script("sac.py", cwd, *args, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
+from script_runs import lengths, load, run_script, scalars  # noqa: E402
 import tdmpc2  # noqa: E402
 
 torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
@@ -30,18 +31,7 @@ TINY = ["--model-size", "1", "--enc-dim", "32", "--mlp-dim", "32", "--latent-dim
 
 
 def run(cwd, *args, timeout=180):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    return subprocess.run([sys.executable, os.path.join(REPO, "tdmpc2.py"), *args], cwd=cwd,
-                          env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def lengths(stdout: str) -> list[int]:
-    return [int(m) for m in re.findall(r"^episode \d+/\d+ return -?[\d.]+ length (\d+)", stdout,
-                                       re.M)]
-
-
-def load(path):
-    return torch.load(path, weights_only=True)
+    return run_script("tdmpc2.py", cwd, *args, timeout=timeout)
 
 
 def small_args(**kw) -> tdmpc2.Args:
@@ -219,13 +209,6 @@ def trained(tmp_path_factory):
     assert p.returncode == 0, p.stderr
     (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
     return cwd, run_dir, p.stdout
-
-
-def scalars(run_dir, tag):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(run_dir)
-    acc.Reload()
-    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
 
 
 def test_training_updates_between_episodes(trained):
