@@ -1,7 +1,7 @@
-"""MPPI: the paper's model-based controller (Sec. III-C, Eq. 5).
+"""MPPI: the paper's model-based controller (Sec. III-C, Eq. 4).
 
 Inside the environment it is the base policy (its action is part of the state and the base of
-the residual, Eq. 4) and the reset policy after a collision, at temperature 0.001. Run alone,
+the residual, Eq. 3) and the reset policy after a collision, at temperature 0.001. Run alone,
 ``python mppi.py`` is the non-learning baseline at temperature 0.1.
 
 What it gets is what the real car has: the LiDAR scan, the wheel speed and the steering angle.
@@ -34,7 +34,7 @@ class MPPIConfig:
     dt: float = 0.01
     """s per prediction step (the paper's 10 ms)"""
     temperature: float = 0.001
-    """lambda of Eq. (5): 0.001 for the base / reset policy, 0.1 for the baseline"""
+    """lambda of Eq. (4): 0.001 for the base / reset policy, 0.1 for the baseline"""
     noise_speed: float = 1.0
     """std of the speed perturbations, m/s"""
     noise_steer: float = 0.2
@@ -217,7 +217,7 @@ class CostMap:
 
 
 class MPPI:
-    """Sampling-based MPC (Eq. 5) over the kinematic bicycle model. ``solve`` returns the first
+    """Sampling-based MPC (Eq. 4) over the kinematic bicycle model. ``solve`` returns the first
     action [speed, steering] of the updated mean sequence and keeps the rest as the warm start.
 
     Model (state at the centre of gravity, in the LiDAR frame of the current scan):
@@ -372,7 +372,7 @@ class MPPI:
         np.minimum(actions, self.high.astype(np.float32)[None, :, None], out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode)
-        # Eq. (5) solved by importance weighting: w ~ exp(R / lambda)
+        # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
         w = np.exp((reward - reward.max()) / c.temperature)
         w /= w.sum()
         self.mean = (actions @ w.astype(np.float32)).astype(np.float64)

@@ -9,7 +9,7 @@ The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.
   space: a_env = centre + half * a. Without --residual that is the full command
   [-1, 3] m/s x [-0.4189, 0.4189] rad (an untrained policy, mean 0, asks for 1 m/s straight);
   with --residual it is the residual box [-2, 2] x [-0.4189, 0.4189] (mean 0 = the base action,
-  Eq. 4). Actions are sampled from the Gaussian unclipped; the env clips what it applies.
+  Eq. 3). Actions are sampled from the Gaussian unclipped; the env clips what it applies.
 - Budget in episodes (--total-episodes); learning-rate annealing follows the episode fraction.
 - Observation / reward normaliser statistics live in the checkpoint and are restored by
   --resume and --eval-checkpoint (evaluation uses the saved observation normaliser, frozen).
@@ -49,7 +49,7 @@ class Args:
     total_episodes: int = 200
     """episodes to run (the paper's budget)"""
     residual: bool = False
-    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 4)"""
+    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
     real: bool = False
     """drive the physical car instead of the simulator"""
     capture_video: bool = False

@@ -48,7 +48,7 @@ class Args:
     total_episodes: int = 200
     """episodes to train (the paper's budget); with --resume, the run's new total"""
     residual: bool = False
-    """residual learning (w_b = 1, Eq. 4): the actor outputs a correction to the MPPI base action"""
+    """residual learning (w_b = 1, Eq. 3): the actor outputs a correction to the MPPI base action"""
     real: bool = False
     """drive the physical car instead of the simulator"""
     capture_video: bool = False
@@ -127,7 +127,7 @@ class Actor(nn.Module):
     """tanh-Gaussian policy; tanh's [-1, 1] is scaled to the env's action box [low, high]:
     without --residual the full command [-1, 3] m/s x [-0.4189, 0.4189] rad; with --residual the
     residual box, +-half the command range (+-2 m/s, +-0.4189 rad, at --env.residual-scale 1),
-    so that base + residual can reach every command (Eq. 4 clips the sum to the bounds)."""
+    so that base + residual can reach every command (Eq. 3 clips the sum to the bounds)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, low, high):
         super().__init__()

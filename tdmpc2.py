@@ -25,7 +25,7 @@ Differences from the official code, all forced by this task or made for the CPU:
   sync but the returned action.
 - Actions live in [-1, 1]^2 and are mapped affinely onto the env's box (a_env = centre + half*a):
   the full command [-1, 3] m/s x [-0.4189, 0.4189] rad, or the residual box with --residual
-  (a = 0: the base action, Eq. 4).
+  (a = 0: the base action, Eq. 3).
 
   python tdmpc2.py                                     # 5M preset, simulated car
   python tdmpc2.py --model-size 1 --plan-deadline-ms 15
@@ -77,7 +77,7 @@ class Args:
     total_episodes: int = 200
     """episodes to run (the paper's budget)"""
     residual: bool = False
-    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 4)"""
+    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
     real: bool = False
     """drive the physical car instead of the simulator (plans with --plan-deadline-ms 15 unless
     given)"""

@@ -3,11 +3,11 @@
 A *car* is anything that returns a sensor ``Reading`` and takes a (speed, steering) command once
 per 20 ms control period: ``envs.sim.SimCar`` or ``envs.real.RealCar``. Everything else, the
 observation history (Eq. 1), the reward (Eq. 2), the collision indicator, the residual sum and
-the base-policy override (Eq. 4), episode ends and the reset-free reset, lives here.
+the base-policy override (Eq. 3), episode ends and the reset-free reset, lives here.
 
 One control step, as ``step(a)`` runs it:
     I_t = indicator(scan_t)                                  (from the previous step)
-    applied = a_base_t if I_t else clip(a + w_b * a_base_t)  (Eq. 4)
+    applied = a_base_t if I_t else clip(a + w_b * a_base_t)  (Eq. 3)
     reading_{t+1} = car.step(applied)
     I_{t+1} = indicator(scan_{t+1}); a_base_{t+1} = base_policy(reading_{t+1})
     r = w_v v_{t+1} - w_c |v_{t+1}| I_{t+1}                  (Eq. 2, on the state reached)
@@ -79,7 +79,7 @@ def downsample_indices(num_beams: int, scan_beams: int = 1081) -> np.ndarray:
 
 
 class ResetFreeEnv(gym.Env):
-    """Gymnasium env of the reset-free MDP over ``car``. ``residual`` sets w_b = 1 (Eq. 4)."""
+    """Gymnasium env of the reset-free MDP over ``car``. ``residual`` sets w_b = 1 (Eq. 3)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
@@ -194,9 +194,9 @@ class ResetFreeEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             self.nonfinite_actions += 1  # a learner's NaN/inf never reaches the car
             applied = base
-        elif override:  # Eq. (4), I(d_t) = 1: the base policy acts as the reset controller
+        elif override:  # Eq. (3), I(d_t) = 1: the base policy acts as the reset controller
             applied = base
-        else:  # Eq. (4), I(d_t) = 0: a + w_b * a_base, clipped to the command bounds
+        else:  # Eq. (3), I(d_t) = 0: a + w_b * a_base, clipped to the command bounds
             applied = np.clip(a + self.w_b * base, self.cmd_low, self.cmd_high)
         self._drive(applied)
         v = self.reading.speed

@@ -103,7 +103,7 @@ def test_collision_terminates_and_the_base_policy_overrides():
     with pytest.warns(UserWarning, match="restartable"):
         obs, info = env.reset()
     assert info["reset_timeout"] and info["reset_steps"] == 5 and info["collision"]
-    # still in collision: the learner's action is replaced by the base action (Eq. 4)
+    # still in collision: the learner's action is replaced by the base action (Eq. 3)
     _, _, term, _, info = env.step(np.array([-1.0, 0.3]))
     assert info["override"] and info["applied_action"] == pytest.approx([1.0, 0.0])
     assert term
