@@ -32,3 +32,28 @@ def scalars(run_dir, tag):
     acc = EventAccumulator(run_dir)
     acc.Reload()
     return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+def train(run, cwd, *args):
+    """A finished training run: (its run folder, its stdout)."""
+    import glob
+    p = run(cwd, *args)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(os.path.join(str(cwd), "runs", "*"))
+    return run_dir, p.stdout
+
+
+def interrupt_after(script, cwd, episode, *args):
+    """Start a long run, send SIGINT once episode ``episode`` is printed, wait for the exit:
+    (the process, the rest of its stdout, its stderr)."""
+    import signal
+    env = {**os.environ, "PYTHONPATH": REPO}
+    proc = subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
+                             "1000", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith(f"episode {episode}/"):
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    return proc, out, err

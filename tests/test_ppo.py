@@ -6,7 +6,6 @@ import glob
 import os
 import random
 import re
-import signal
 import subprocess
 import sys
 
@@ -16,7 +15,7 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import lengths, load, run_script, scalars  # noqa: E402
+from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
 import envs  # noqa: E402
 import ppo  # noqa: E402
 
@@ -45,10 +44,7 @@ def run(cwd, *args, timeout=120):
 def trained(tmp_path_factory):
     """4 episodes, rollouts of >= 30 steps: at least one update."""
     cwd = tmp_path_factory.mktemp("train")
-    p = run(cwd, "--total-episodes", "4", *TINY)
-    assert p.returncode == 0, p.stderr
-    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
-    return cwd, run_dir, p.stdout
+    return (cwd, *train(run, cwd, "--total-episodes", "4", *TINY))
 
 
 def test_training_updates_between_whole_episodes(trained):
@@ -172,15 +168,7 @@ def test_residual_with_two_cars(tmp_path):
 
 
 def test_ctrl_c_saves_and_stops(tmp_path):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "ppo.py"), "--total-episodes",
-                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    for line in proc.stdout:
-        if line.startswith("episode 2/"):
-            break
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    proc, _, err = interrupt_after("ppo.py", tmp_path, 2, *TINY)
     assert proc.returncode == 130
     assert "interrupted" in err and "--resume" in err
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import glob
 import os
 import re
-import signal
 import subprocess
 import sys
 
@@ -16,7 +15,7 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import lengths, load, run_script, scalars  # noqa: E402
+from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
 import envs  # noqa: E402
 import sac  # noqa: E402
 
@@ -43,10 +42,7 @@ def run(cwd, *args, timeout=120):
 def trained(tmp_path_factory):
     """4 episodes of <= 20 steps, warm-up 30 steps: updates after episodes 2, 3 and 4."""
     cwd = tmp_path_factory.mktemp("train")
-    p = run(cwd, "--total-episodes", "4", *TINY)
-    assert p.returncode == 0, p.stderr
-    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
-    return cwd, run_dir, p.stdout
+    return (cwd, *train(run, cwd, "--total-episodes", "4", *TINY))
 
 
 def test_training_updates_between_episodes_with_utd_one(trained):
@@ -214,15 +210,7 @@ def test_eval_is_deterministic_and_learns_nothing(trained, tmp_path):
 
 
 def test_ctrl_c_saves_and_stops(tmp_path):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "sac.py"), "--total-episodes",
-                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    for line in proc.stdout:
-        if line.startswith("episode 3/"):
-            break
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    proc, out, err = interrupt_after("sac.py", tmp_path, 3, *TINY)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))

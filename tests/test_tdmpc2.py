@@ -7,7 +7,6 @@ import glob
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 
@@ -20,7 +19,7 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import lengths, load, run_script, scalars  # noqa: E402
+from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
 import tdmpc2  # noqa: E402
 
 torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
@@ -205,10 +204,7 @@ def test_deadline_always_returns_an_action():
 def trained(tmp_path_factory):
     """3 episodes of <= 20 steps, 40 warm-up steps: a burst of updates, then one per step."""
     cwd = tmp_path_factory.mktemp("train")
-    p = run(cwd, "--total-episodes", "4", *TINY)
-    assert p.returncode == 0, p.stderr
-    (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
-    return cwd, run_dir, p.stdout
+    return (cwd, *train(run, cwd, "--total-episodes", "4", *TINY))
 
 
 def test_training_updates_between_episodes(trained):
@@ -274,15 +270,7 @@ def test_eval_is_deterministic_and_learns_nothing(trained, tmp_path):
 
 
 def test_ctrl_c_saves_and_stops(tmp_path):
-    env = {**os.environ, "PYTHONPATH": REPO}
-    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "tdmpc2.py"), "--total-episodes",
-                             "1000", *TINY], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    for line in proc.stdout:
-        if line.startswith("episode 2/"):
-            break
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    proc, _, err = interrupt_after("tdmpc2.py", tmp_path, 2, *TINY)
     assert proc.returncode == 130
     assert "interrupted" in err and "--resume" in err
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
