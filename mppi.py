@@ -15,6 +15,7 @@ bicycle model, the sampler and update, and the baseline script. numpy only.
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -156,64 +157,123 @@ class CostMap:
     linearly to 0 over the next ``clearance`` metres (a cone kernel convolved with the
     occupancy, capped at 1). Cells behind a return (farther along a beam than what the beam
     hit) are unknown and lethal, so a predicted state can never tunnel through a wall; the
-    90 degrees behind the car, which the LiDAR cannot see, count as free. The convolutions
-    run as one batch of FFTs."""
+    90 degrees behind the car, which the LiDAR cannot see, count as free.
+
+    Both convolutions are one FFT pair: the kernel is the cone plus LETHAL times the disk, so
+    a cell reaches LETHAL exactly when a return lies within the disk (the cone sum alone
+    stays below the beam count)."""
+
+    LETHAL = 2.0 ** 12  # > SCAN_BEAMS, so no sum of cone values reaches it
 
     def __init__(self, cfg: MPPIConfig):
         self.cfg = cfg
         self.res = cfg.resolution
         self.r_lethal = footprint_circles(cfg.length, cfg.width, cfg.collision_margin)[1]
         r_out = self.r_lethal + cfg.clearance
-        pad = int(math.ceil(r_out / self.res)) + 1
+        pad = int(math.ceil(r_out / self.res)) + 1  # returns this far inside never wrap around
         self.n = int(math.ceil(2 * cfg.extent / self.res)) + 2 * pad  # padded grid side
         self.pad = pad
-        # kernels centred at cell (0, 0) of the circular FFT grid
+        # the kernel centred at cell (0, 0) of the circular FFT grid
         k = np.arange(self.n)
         k = np.where(k > self.n // 2, k - self.n, k) * self.res
         dist = np.hypot(k[:, None], k[None, :])
-        lethal = (dist <= self.r_lethal).astype(np.float32)
-        cone = np.clip((r_out - dist) / max(cfg.clearance, 1e-9), 0.0, 1.0).astype(np.float32)
-        self.kernel_f = np.fft.rfft2(np.stack((lethal, cone)))
+        cone = np.clip((r_out - dist) / max(cfg.clearance, 1e-9), 0.0, 1.0)
+        self.kernel_f = np.fft.rfft2(cone + self.LETHAL * (dist <= self.r_lethal))
         self.origin = -cfg.extent - pad * self.res  # coordinate of the lower edge of cell 0
         self.inv_res = 1.0 / self.res
         self.level = np.zeros(self.n * self.n, dtype=np.float32)
-        # polar coordinates of every cell centre, for the unknown-space rule
+        # polar coordinates of every cell centre, for the unknown-space rule; cells the LiDAR
+        # cannot see point at an extra "no return" entry after the last beam
         c = self.origin + (np.arange(self.n) + 0.5) * self.res
         cx, cy = np.meshgrid(c, c, indexing="ij")
         beam = np.rint(np.arctan2(cy, cx) / (2 * math.pi / 1440)).astype(np.int64) + 540
-        self.cell_beam = np.clip(beam, 0, SCAN_BEAMS - 1).reshape(-1)
-        self.cell_seen = ((beam >= 0) & (beam < SCAN_BEAMS)).reshape(-1)
-        self.cell_range = np.hypot(cx, cy).reshape(-1)
+        self.cell_beam = np.where((beam >= 0) & (beam < SCAN_BEAMS), beam,
+                                  SCAN_BEAMS).reshape(-1)
+        self.cell_range = np.hypot(cx, cy).reshape(-1).astype(np.float32)
+        # scratch, reused by every build (see MPPI._scratch)
+        self.ranges = np.full(SCAN_BEAMS + 1, np.inf, dtype=np.float32)
+        self.occ = np.zeros((self.n, self.n))
+        self.spectrum = np.empty_like(self.kernel_f)
+        self.conv = np.empty((self.n, self.n))
+        self.behind = np.empty(self.n * self.n, dtype=np.float32)
+        self.mask = np.empty(self.n * self.n, dtype=bool)
+        # the footprint capsule in cell units, for footprint()
+        offsets = footprint_circles(cfg.length, cfg.width, cfg.collision_margin)[0]
+        self.scale = np.float32(self.inv_res)
+        self.shift = np.float32(-self.origin * self.inv_res)
+        self.offsets = (offsets * self.inv_res).astype(np.float32)
+        self.by_shape: dict = {}
 
     def build(self, scan: np.ndarray) -> "CostMap":
-        pts = scan_points(scan)
-        idx = np.floor((pts - self.origin) * self.inv_res).astype(np.int64)
-        ok = np.all((idx >= self.pad) & (idx < self.n - self.pad), axis=1)
-        occ = np.zeros(self.n * self.n, dtype=np.float32)
-        occ[idx[ok, 0] * self.n + idx[ok, 1]] = 1.0
-        conv = np.fft.irfft2(np.fft.rfft2(occ.reshape(self.n, self.n))[None] * self.kernel_f,
-                             s=(self.n, self.n))
-        level = np.clip(conv[1], 0.0, 0.999).reshape(-1)
-        level[level < 1e-4] = 0.0  # FFT round-off far from any return
-        level[conv[0].reshape(-1) > 0.5] = 1.0
-        with np.errstate(invalid="ignore"):
-            ranges = np.where(np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE), scan, np.inf)
-        level[self.cell_seen & (self.cell_range > ranges[self.cell_beam])] = 1.0
-        self.level = level.astype(np.float32)
+        scan = np.asarray(scan, dtype=np.float64)
+        if scan.shape != (SCAN_BEAMS,):
+            raise ValueError(f"scan must have {SCAN_BEAMS} ranges, got shape {scan.shape}")
+        with np.errstate(invalid="ignore"):  # no return (see scan_points): 1 km away
+            valid = np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE)
+        r = np.where(valid, scan, 1e3)  # far beyond the map
+        self.ranges[:SCAN_BEAMS] = r
+        # occupancy of the returns within the extent
+        i = (r * SCAN_COS - self.origin) * self.inv_res
+        j = (r * SCAN_SIN - self.origin) * self.inv_res
+        lo, hi = self.pad, self.n - self.pad
+        ok = (i >= lo) & (i < hi) & (j >= lo) & (j < hi)
+        self.occ.fill(0.0)
+        self.occ.reshape(-1)[i[ok].astype(np.int64) * self.n + j[ok].astype(np.int64)] = 1.0
+        spectrum = np.fft.rfft2(self.occ, out=self.spectrum)
+        spectrum *= self.kernel_f
+        conv = np.fft.irfft2(self.spectrum, s=(self.n, self.n), out=self.conv).reshape(-1)
+        level, mask = self.level, self.mask
+        np.minimum(conv, 0.999, out=level)
+        np.copyto(level, 0.0, where=level < 1e-4)  # FFT round-off far from any return
+        np.greater(conv, 0.5 * self.LETHAL, out=mask)
+        np.copyto(level, 1.0, where=mask)
+        np.take(self.ranges, self.cell_beam, out=self.behind)
+        np.greater(self.cell_range, self.behind, out=mask)  # behind a return: unknown
+        np.copyto(level, 1.0, where=mask)
         return self
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Cost level at points in the LiDAR frame (1 = lethal); beyond the map the nearest
         border cell answers (the map is sized so that the planner's reach stays inside)."""
-        scale, off = np.float32(self.inv_res), np.float32(-self.origin * self.inv_res)
-        i = (x * scale + off).astype(np.int32)
-        j = (y * scale + off).astype(np.int32)
-        for k in (i, j):
-            np.maximum(k, 0, out=k)
-            np.minimum(k, self.n - 1, out=k)
-        i *= self.n
-        i += j
-        return np.take(self.level, i)
+        i = np.clip(np.floor((np.asarray(x) - self.origin) * self.inv_res), 0, self.n - 1)
+        j = np.clip(np.floor((np.asarray(y) - self.origin) * self.inv_res), 0, self.n - 1)
+        return self.level[i.astype(np.int64) * self.n + j.astype(np.int64)]
+
+    def footprint(self, x: np.ndarray, y: np.ndarray, cos: np.ndarray,
+                  sin: np.ndarray) -> np.ndarray:
+        """Highest cost level under the footprint capsule (footprint_circles) of car poses
+        given as the CG (x, y) in the LiDAR frame and the heading (cos, sin), all float32 of
+        one shape S. Returns an (S) array, valid until the next call with that shape. Beyond
+        the map the nearest border cell answers, as in lookup()."""
+        b = self._scratch(x.shape)
+        c, g, idx = b.centre, b.circle, b.index
+        np.multiply(x, self.scale, out=c[0])  # the centre in cell units
+        np.multiply(y, self.scale, out=c[1])
+        c += self.shift
+        np.multiply(b.offsets, cos, out=g[0])  # the circles around it
+        np.multiply(b.offsets, sin, out=g[1])
+        g += c[:, None]
+        np.clip(g, 0, self.n - 0.5, out=g)  # beyond the map: the nearest border cell
+        np.copyto(idx, g, casting="unsafe")  # floor, as every entry is >= 0
+        flat = idx[0]
+        flat *= self.n
+        flat += idx[1]
+        np.take(self.level, flat, out=b.level)
+        return np.max(b.level, axis=0, out=b.max)
+
+    def _scratch(self, shape: tuple) -> SimpleNamespace:
+        """The footprint lookup's arrays for poses of this shape, kept between calls (see
+        MPPI._scratch)."""
+        b = self.by_shape.get(shape)
+        if b is None:
+            m = len(self.offsets)
+            b = self.by_shape[shape] = SimpleNamespace(
+                centre=np.empty((2,) + shape, np.float32),
+                circle=np.empty((2, m) + shape, np.float32),
+                index=np.empty((2, m) + shape, np.intp),  # what take() wants
+                level=np.empty((m,) + shape, np.float32), max=np.empty(shape, np.float32),
+                offsets=self.offsets.reshape((m,) + (1,) * len(shape)))
+        return b
 
 
 class MPPI:
@@ -233,8 +293,10 @@ class MPPI:
         self.low = np.array([self.cfg.speed_min, -self.cfg.steer_max])
         self.high = np.array([self.cfg.speed_max, self.cfg.steer_max])
         self.sigma = np.array([self.cfg.noise_speed, self.cfg.noise_steer])
-        self.circles = footprint_circles(self.cfg.length, self.cfg.width,
-                                         self.cfg.collision_margin)[0]
+        # the same, shaped (1, 2, 1) for the (T, 2, K) action samples
+        self.low32, self.high32, self.sigma32 = (a.astype(np.float32)[None, :, None]
+                                                 for a in (self.low, self.high, self.sigma))
+        self.by_shape: dict = {}
         self.seed(seed)
 
     def seed(self, seed: int | None) -> None:
@@ -249,52 +311,69 @@ class MPPI:
         """Base-policy interface of envs.mdp: a Reading in, an action out."""
         return self.solve(reading.scan, reading.speed, reading.steering)
 
+    def _scratch(self, T: int, K: int) -> SimpleNamespace:
+        """Arrays kept between solves, per (T, K). A solve allocates no large temporaries:
+        freshly allocated ones come back from the OS as new pages on every solve, and those
+        page faults cost about 0.3 ms per solve (measured with benchmarks/bench_mppi.py)."""
+        b = self.by_shape.get((T, K))
+        if b is None:
+            f32 = np.float32
+            b = self.by_shape[(T, K)] = SimpleNamespace(
+                tri=np.tri(T, dtype=f32), uniform=np.empty((2, T, K), f32),
+                actions=np.empty((T, 2, K), f32), step=np.empty((T, 2, K), f32),
+                xy=np.empty((T, 2, K), f32), hit=np.empty((T, K), bool),
+                **{name: np.empty((T, K), f32) for name in (
+                    "v", "delta", "tan", "turn", "yaw", "heading", "cos", "sin", "r", "tmp")})
+        return b
+
     def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float):
         """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns
         (x, y, yaw, v, heading, tan(delta)), each (T, K), the CG in the LiDAR frame after
-        each step; heading = yaw before the step + slip angle beta."""
+        each step; heading = yaw before the step + slip angle beta. The arrays are the
+        planner's scratch: valid until the next call."""
         c = self.cfg
         T, _, K = actions.shape
-        f32 = np.float32
+        f32, b = np.float32, self._scratch(T, K)
         cmd = actions.astype(f32, copy=False)
         # actuators, step by step: steering slews at sv_max, speed follows the command with
         # the F1TENTH low-level gains (accelerate, brake, reverse, brake while reversing)
         gains = np.array([10 * c.a_max / 20.0, 10 * c.a_max / 5.0,
-                          2 * c.a_max / 20.0, 2 * c.a_max / 5.0], dtype=f32)
-        dsv, amax = f32(c.sv_max * dt), f32(c.a_max)
-        vs, deltas = np.empty((T, K), dtype=f32), np.empty((T, K), dtype=f32)
-        v = np.full(K, speed, dtype=f32)
-        delta = np.full(K, steering, dtype=f32)
+                          2 * c.a_max / 20.0, 2 * c.a_max / 5.0], dtype=f32) * f32(dt)
+        dsv, dv_max = f32(c.sv_max * dt), f32(c.a_max * dt)
+        vs, deltas = b.v, b.delta
+        v_prev, d_prev = np.full(K, speed, dtype=f32), np.full(K, steering, dtype=f32)
         for t in range(T):
-            step = cmd[t, 1] - delta
-            np.minimum(step, dsv, out=step)
-            np.maximum(step, -dsv, out=step)
-            delta += step
-            dv = cmd[t, 0] - v
-            kp = gains[((v <= 0) << 1) | (dv <= 0)]
-            kp *= dv
-            np.minimum(kp, amax, out=kp)
-            np.maximum(kp, -amax, out=kp)
-            kp *= f32(dt)
-            v += kp
-            vs[t], deltas[t] = v, delta
+            v, d = vs[t], deltas[t]
+            np.subtract(cmd[t, 1], d_prev, out=d)
+            np.minimum(d, dsv, out=d)
+            np.maximum(d, -dsv, out=d)
+            d += d_prev
+            np.subtract(cmd[t, 0], v_prev, out=v)  # speed error
+            v *= gains[((v_prev <= 0) << 1) | (v <= 0)]
+            np.minimum(v, dv_max, out=v)
+            np.maximum(v, -dv_max, out=v)
+            v += v_prev
+            v_prev, d_prev = v, d
         # kinematic bicycle at the CG: rates in one go over the horizon, then the running sums
-        # (row by row: numpy's cumsum along the leading axis is several times slower)
-        tan_d = np.tan(deltas)
-        yaws = vs * tan_d
-        yaws *= f32(dt / c.wheelbase)
-        heading = np.arctan(f32(c.lr / c.wheelbase) * tan_d)
-        for t in range(1, T):
-            yaws[t] += yaws[t - 1]
-            heading[t] += yaws[t - 1]
-        xs = vs * np.cos(heading)
-        ys = vs * np.sin(heading)
-        xs *= f32(dt)
-        ys *= f32(dt)
-        xs[0] -= f32(c.lidar_x)
-        for t in range(1, T):
-            xs[t] += xs[t - 1]
-            ys[t] += ys[t - 1]
+        # as one matrix product with a lower triangle of ones (numpy's cumsum along the
+        # leading axis is ten times slower)
+        tan_d = np.tan(deltas, out=b.tan)
+        turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
+        turn *= f32(dt / c.wheelbase)
+        yaws = np.matmul(b.tri, turn, out=b.yaw)
+        heading = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.heading)
+        np.arctan(heading, out=heading)
+        heading += yaws
+        heading -= turn
+        step = b.step
+        np.cos(heading, out=step[:, 0])
+        np.sin(heading, out=step[:, 1])
+        step *= vs[:, None]
+        step *= f32(dt)
+        xy = b.xy
+        np.matmul(b.tri, step.reshape(T, 2 * K), out=xy.reshape(T, 2 * K))
+        xs, ys = xy[:, 0], xy[:, 1]
+        xs -= f32(c.lidar_x)
         return xs, ys, yaws, vs, heading, tan_d
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
@@ -313,13 +392,12 @@ class MPPI:
         c = self.cfg
         dt = c.dt if dt is None else dt
         T, _, K = actions.shape
-        f32 = np.float32
+        f32, b = np.float32, self._scratch(T, K)
         xs, ys, yaws, vs, heading, tan_d = self.predict(actions, speed, steering, dt)
         # the footprint circles of every predicted state, looked up in one go
-        cy, sy = np.cos(yaws), np.sin(yaws)
-        o = self.circles.astype(f32)[:, None, None]
-        level = self.costmap.lookup(xs + o * cy, ys + o * sy).max(axis=0)  # (T, K)
-        hit = level >= 1.0
+        cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
+        level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
+        hit = np.greater_equal(level, 1.0, out=b.hit)
         # once clear, a new hit is a crash that lasts for the rest of the horizon
         clear = ~hit[0]
         for t in range(1, T):
@@ -328,9 +406,13 @@ class MPPI:
                 clear |= ~hit[t]
             if crash.any():
                 hit[t:] |= crash
-        level[hit] = 1.0
-        r = np.where(hit, -(c.w_c * np.abs(vs) + f32(c.w_stuck)), c.w_v * vs)
-        r -= f32(c.w_clear) * level
+        np.copyto(level, 1.0, where=hit)
+        r = np.abs(vs, out=b.r)  # in collision: -(w_c |v| + w_stuck)
+        r *= f32(-c.w_c)
+        r -= f32(c.w_stuck)
+        np.copyto(r, np.multiply(vs, f32(c.w_v), out=b.tmp), where=~hit)  # clear: w_v v
+        level *= f32(c.w_clear)
+        r -= level
         # terminal cost: the footprint carried on straight along the last heading. Straight,
         # not on the model's arc: on this floor the car turns far wider than the kinematic
         # model believes, and a planner trusting the arc runs into the wall
@@ -339,8 +421,7 @@ class MPPI:
             reach = np.maximum(reach, f32(c.reset_face))
         h = heading[-1]
         tx, ty = xs[-1] + reach * np.cos(h), ys[-1] + reach * np.sin(h)
-        o1 = o[:, 0]
-        term = self.costmap.lookup(tx + o1 * cy[-1], ty + o1 * sy[-1]).max(axis=0)
+        term = self.costmap.footprint(tx, ty, cos_y[-1], sin_y[-1])
         term[hit[-1]] = 1.0
         r[-1] -= f32(c.w_terminal) * term
         return r.sum(axis=0, dtype=np.float64)
@@ -358,26 +439,30 @@ class MPPI:
         reset_mode = self.since_collision < c.reset_hold
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
         # laid out (T, 2, K) as the rollout wants them
-        K, T = c.num_samples, c.horizon
-        u = self.rng.random((2, T, K), dtype=np.float32)
-        rad = np.sqrt(-2.0 * np.log1p(-u[0]))
-        u[1] *= np.float32(2 * math.pi)
-        actions = np.empty((T, 2, K), dtype=np.float32)
-        np.multiply(rad, np.cos(u[1]), out=actions[:, 0])
-        np.multiply(rad, np.sin(u[1]), out=actions[:, 1])
-        actions *= self.sigma.astype(np.float32)[None, :, None]
+        K, T, f32 = c.num_samples, c.horizon, np.float32
+        b = self._scratch(T, K)
+        u = self.rng.random((2, T, K), dtype=f32, out=b.uniform)
+        rad = np.log1p(np.negative(u[0], out=u[0]), out=u[0])  # ln(1 - u), u in [0, 1)
+        rad *= f32(-2.0)
+        np.sqrt(rad, out=rad)
+        u[1] *= f32(2 * math.pi)
+        actions = b.actions
+        np.cos(u[1], out=actions[:, 0])
+        np.sin(u[1], out=actions[:, 1])
+        actions *= rad[:, None]
+        actions *= self.sigma32
         actions[:, :, 0] = 0.0  # the previous solution itself is always a candidate
-        actions += self.mean.astype(np.float32)[:, :, None]
-        np.maximum(actions, self.low.astype(np.float32)[None, :, None], out=actions)
-        np.minimum(actions, self.high.astype(np.float32)[None, :, None], out=actions)
+        actions += self.mean.astype(f32)[:, :, None]
+        np.maximum(actions, self.low32, out=actions)
+        np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
-        w = np.exp((reward - reward.max()) / c.temperature)
-        w /= w.sum()
-        self.mean = (actions @ w.astype(np.float32)).astype(np.float64)
-        first = self.mean[0].copy()
-        self.mean = np.concatenate((self.mean[1:], self.mean[-1:]))  # warm start, shifted
+        weight = np.exp((reward - reward.max()) / c.temperature)
+        weight /= weight.sum()
+        mean = (actions.reshape(2 * T, K) @ weight.astype(f32)).reshape(T, 2)
+        first = mean[0].astype(np.float64)
+        self.mean = np.concatenate((mean[1:], mean[-1:])).astype(np.float64)  # warm start
         return first
 
 

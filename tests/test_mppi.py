@@ -71,6 +71,51 @@ def test_cost_map_levels_against_hand_computed_values():
     assert look(-0.5, 0.0) == 0.0
 
 
+def test_footprint_lookup_against_hand_computed_capsule():
+    cfg = MPPIConfig()
+    cm = CostMap(cfg).build(scan_of_points([(0.5, 0.0)]))
+    r_l, w = cm.r_lethal, cfg.clearance
+    f32 = np.float32
+
+    def level(x, y, yaw):  # poses of the CG in the LiDAR frame
+        a = lambda v: np.array([v], f32)
+        return float(cm.footprint(a(x), a(y), a(math.cos(yaw)), a(math.sin(yaw)))[0])
+
+    # heading along x: the front circle's centre is 0.2125 m ahead of the CG
+    assert level(0.5 - 0.2125 - 0.15, 0.0, 0.0) == 1.0                  # front circle: 0.15 m
+    assert level(0.5 + 0.2125 + 0.15, 0.0, 0.0) == 1.0                  # rear circle: 0.15 m
+    # beside the return, 0.30 m from the middle circle: on the cone, 1 - (0.30 - r_l) / w
+    cone = 1 - (0.30 - r_l) / w
+    assert level(0.5, -0.30, 0.0) == pytest.approx(cone, abs=0.1)
+    # turned by 90 degrees the capsule lies along y: its front circle is now 0.15 m away
+    assert level(0.5, -0.2125 - 0.15, math.pi / 2) == 1.0
+    assert level(0.5 - 0.30, -0.2125 - 0.15, math.pi / 2) < 1.0
+    # a batch answers like single poses, and a pose beyond the map gets a border cell's level
+    xs = np.array([[0.1375, 0.5], [5.0, -5.0]], f32)
+    ys = np.array([[0.0, -0.30], [5.0, -5.0]], f32)
+    got = cm.footprint(xs, ys, np.ones_like(xs), np.zeros_like(xs))
+    assert got[0, 0] == 1.0 and got[0, 1] == pytest.approx(cone, abs=0.1)
+    assert np.all((got[1] >= 0) & (got[1] <= 1))
+
+
+def test_a_warm_solve_allocates_no_large_arrays():
+    """Fresh large temporaries cost page faults on every solve (about 0.3 ms of the 1 ms
+    budget, measured): the planner keeps its arrays. What remains is the FFT's own work
+    space (about 0.2 MB); the planner without reuse peaked at 1.4 MB."""
+    import tracemalloc
+    planner = MPPI(MPPIConfig(), seed=0)
+    scan = wall_ahead(0.8)
+    for _ in range(3):
+        planner.solve(scan, 1.0, 0.0)
+    tracemalloc.start()
+    try:
+        planner.solve(scan, 1.0, 0.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 512 * 1024, f"a solve allocated {peak / 1024:.0f} KiB"
+
+
 def test_model_rollout_against_hand_computed_values():
     p = MPPI(MPPIConfig(num_samples=2), seed=0)
     T, dt, L = 10, 0.01, 0.3302
@@ -157,7 +202,9 @@ def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
     env = envs.make(envs.EnvConfig(max_reset_steps=1000))
     env.reset(seed=3)
     steps = []
-    for heading in (0.0, 0.4, -0.4):  # head-on and at angles, full speed into the wall
+    # head-on and at angles, full speed into the wall: steering this small turns on a circle
+    # wider than the arena, so every approach ends in a contact
+    for heading in (0.0, 0.1, -0.1):
         for _ in range(300):
             _, _, term, _, info = env.step(np.array([3.0, heading]))
             if term:
