@@ -458,7 +458,9 @@ class MPPI:
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
-        weight = np.exp((reward - reward.max()) / c.temperature)
+        # (exponents below -60 clamped: their weights stay ~1e-26, and exp is slow on the
+        # way to underflow)
+        weight = np.exp(np.maximum((reward - reward.max()) / c.temperature, -60.0))
         weight /= weight.sum()
         mean = (actions.reshape(2 * T, K) @ weight.astype(f32)).reshape(T, 2)
         first = mean[0].astype(np.float64)
