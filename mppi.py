@@ -64,6 +64,15 @@ class MPPIConfig:
     reset_dt: float = 0.05
     """s per prediction step in reset mode (in collision now, or within reset_hold solves of
     it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
+    reset_dt_far: float = 0.1
+    """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision.
+    From rest beside the wall, reverse speed builds up with a 0.26 s time constant and the
+    curved wall follows a car backing along it: within 10 x 50 ms no sample got clear, every
+    plan then only paid the in-collision cost, the standing-still warm start won every solve
+    and the car parked in the margin for good (the 1000-step resets of the sim-to-real gap
+    runs). Not always: a longer step also lets plans that start in contact push on through
+    the wall (a contact at the start is not a crash), which stalled resets on the emulated
+    car"""
     reset_face: float = 0.6
     """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
     ends facing open space instead of reversing blind into the wall behind"""
@@ -93,7 +102,8 @@ class MPPIConfig:
         for name in ("num_samples", "horizon"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MPPIConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("temperature", "dt", "reset_dt", "resolution", "extent", "steer_max", "speed_max"):
+        for name in ("temperature", "dt", "reset_dt", "reset_dt_far", "resolution", "extent",
+                     "steer_max", "speed_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
@@ -457,6 +467,8 @@ class MPPI:
         np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode)
+        if reset_mode and b.hit.all():  # no plan gets out of the contact: look further ahead
+            reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
         # (exponents below -60 clamped: their weights stay ~1e-26, and exp is slow on the
         # way to underflow)

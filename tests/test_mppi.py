@@ -227,3 +227,35 @@ def test_base_policy_interface_takes_a_reading():
     a = planner(reading)
     assert a.shape == (2,) and np.all(np.isfinite(a))
     assert isinstance(env.unwrapped.base_policy, mppi.MPPI)
+
+
+# A state the gap runs parked in for good (python mppi.py --seed 2 with the gap flags of
+# tools/sweep.py: the reset after episode 37 and the 163 after it hit the 1000-step cap): at
+# rest, beside the wall and 6 degrees into it, the front right corner touching, the planner's
+# warm start standing still at full left lock. With 0.05 s reset-mode steps no sampled plan
+# leaves the collision within the horizon, so the standing-still plan won every solve (see
+# MPPIConfig.reset_dt_far).
+# (x, y, steering, speed, yaw, yaw rate, slip) of envs.sim.SimCar.
+PARKED_BESIDE_THE_WALL = (0.36645397951014247, 1.2376475004231469, 0.4189, 0.0,
+                          math.remainder(90.71414645700267, 2 * math.pi), 0.0, 0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reset_policy_leaves_a_parked_wall_contact_under_the_gap_delays(seed):
+    cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
+                         max_reset_steps=200)
+    env = envs.make(cfg)
+    env.reset(seed=seed)
+    car, base = env.unwrapped.car, env.unwrapped.base_policy
+    car.state = PARKED_BESIDE_THE_WALL
+    steer = car.state[2]
+    car.steer_buffer.extend([steer] * 2)
+    car.cmd_queue = type(car.cmd_queue)([(0.0, steer)] * cfg.action_delay)
+    car.readings.extend([car._sense(0.0, 0.0)] * len(car.readings))  # at rest: late = now
+    base.mean = np.tile([0.0, steer], (base.cfg.horizon, 1))  # the parked warm start
+    assert env.unwrapped.indicator(car.readings[0].scan)  # in collision
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a reset timeout would warn
+        _, info = env.reset()
+    assert not info["reset_timeout"] and not info["collision"]
+    assert info["reset_steps"] < 200  # 4 s (about 65 steps)
