@@ -73,6 +73,11 @@ class MPPIConfig:
     runs). Not always: a longer step also lets plans that start in contact push on through
     the wall (a contact at the start is not a crash), which stalled resets on the emulated
     car"""
+    reset_lateral_accel: float = 2.45
+    """m/s^2, the most lateral acceleration the reset-mode model allows (mu g on the paper's
+    floor, mu = 0.25): yaw rate at most this / |v|. With tyres that saturate, the car cannot
+    turn tighter at speed, and a reset policy that plans full-speed turns away from the wall
+    slides along it in the margin for good (0 = no limit)"""
     reset_face: float = 0.6
     """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
     ends facing open space instead of reversing blind into the wall behind"""
@@ -108,7 +113,7 @@ class MPPIConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
         for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
-                     "reset_face",
+                     "reset_face", "reset_lateral_accel",
                      "w_terminal", "lookahead",
                      "collision_margin"):
             v = getattr(self, name)
@@ -159,6 +164,22 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
     px, py = r * SCAN_COS[near] + lidar_x, r * SCAN_SIN[near]
     dx = px[:, None] - offsets[None, :]
     return bool((dx * dx + py[:, None] ** 2 <= radius * radius).any())
+
+
+def contact_side(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
+                 width: float = 0.31, lidar_x: float = 0.10) -> int:
+    """Where the returns inside the footprint capsule lie along the car: +1 all ahead of the
+    centre of gravity, -1 all behind it, 0 both or none (see collision_indicator)."""
+    offsets, radius = footprint_circles(length, width, margin)
+    reach = lidar_x + offsets[-1] + radius
+    with np.errstate(invalid="ignore"):
+        near = np.flatnonzero((np.asarray(scan) < reach) & (np.asarray(scan) >= LIDAR_MIN_RANGE))
+    r = np.asarray(scan, dtype=np.float64)[near]
+    px, py = r * SCAN_COS[near] + lidar_x, r * SCAN_SIN[near]
+    dx = px[:, None] - offsets[None, :]
+    px = px[(dx * dx + py[:, None] ** 2 <= radius * radius).any(axis=1)]
+    ahead, behind = bool((px > 0).any()), bool((px < 0).any())
+    return int(ahead) - int(behind) if ahead != behind else 0
 
 
 class CostMap:
@@ -332,11 +353,13 @@ class MPPI:
                 tri=np.tri(T, dtype=f32), uniform=np.empty((2, T, K), f32),
                 actions=np.empty((T, 2, K), f32), step=np.empty((T, 2, K), f32),
                 xy=np.empty((T, 2, K), f32), hit=np.empty((T, K), bool),
+                toward=np.empty((T, K), bool),
                 **{name: np.empty((T, K), f32) for name in (
                     "v", "delta", "tan", "turn", "yaw", "heading", "cos", "sin", "r", "tmp")})
         return b
 
-    def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float):
+    def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float,
+                lateral_accel: float = 0.0):
         """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns
         (x, y, yaw, v, heading, tan(delta)), each (T, K), the CG in the LiDAR frame after
         each step; heading = yaw before the step + slip angle beta. The arrays are the
@@ -370,6 +393,13 @@ class MPPI:
         tan_d = np.tan(deltas, out=b.tan)
         turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
         turn *= f32(dt / c.wheelbase)
+        if lateral_accel > 0:  # friction limit: |yaw rate| <= lateral_accel / |v|
+            limit = np.abs(vs, out=b.tmp)
+            np.maximum(limit, f32(0.1), out=limit)
+            np.divide(f32(lateral_accel * dt), limit, out=limit)
+            np.minimum(turn, limit, out=turn)
+            np.negative(limit, out=limit)
+            np.maximum(turn, limit, out=turn)
         yaws = np.matmul(b.tri, turn, out=b.yaw)
         heading = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.heading)
         np.arctan(heading, out=heading)
@@ -387,7 +417,8 @@ class MPPI:
         return xs, ys, yaws, vs, heading, tan_d
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
-                       dt: float | None = None, reset_mode: bool = False) -> np.ndarray:
+                       dt: float | None = None, reset_mode: bool = False,
+                       contact: int = 0) -> np.ndarray:
         """Predicted cumulative reward of each of the K action sequences, given as (T, 2, K)
         (step, [speed, steering], sample), on the current cost map. Per predicted step, with
         I the footprint capsule touching a lethal cell:
@@ -403,11 +434,23 @@ class MPPI:
         dt = c.dt if dt is None else dt
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
-        xs, ys, yaws, vs, heading, tan_d = self.predict(actions, speed, steering, dt)
+        xs, ys, yaws, vs, heading, tan_d = self.predict(
+            actions, speed, steering, dt, c.reset_lateral_accel if reset_mode else 0.0)
         # the footprint circles of every predicted state, looked up in one go
         cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
         level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
         hit = np.greater_equal(level, 1.0, out=b.hit)
+        # the wall stops the car: while a rollout is still in the contact it started in (ahead:
+        # contact = +1, behind: -1), moving toward it keeps it there for the rest of the
+        # horizon (the model alone would let it drive through the wall and out the far side)
+        if contact:
+            toward = np.greater(vs * f32(contact), 0.0, out=b.toward)
+            start = hit[0].copy()
+            for t in range(T):
+                start &= hit[t]
+                stop = start & toward[t]
+                if stop.any():
+                    hit[t:] |= stop
         # once clear, a new hit is a crash that lasts for the rest of the horizon
         clear = ~hit[0]
         for t in range(1, T):
@@ -442,8 +485,10 @@ class MPPI:
             raise ValueError(f"MPPI needs a finite speed and steering, got {speed}, {steering}")
         self.costmap.build(scan)
         # in collision now: the reset policy plans over a longer step to see its way out
+        contact = 0
         if collision_indicator(scan, c.collision_margin, c.length, c.width, c.lidar_x):
             self.since_collision = 0
+            contact = contact_side(scan, c.collision_margin, c.length, c.width, c.lidar_x)
         else:
             self.since_collision += 1
         reset_mode = self.since_collision < c.reset_hold
@@ -466,9 +511,10 @@ class MPPI:
         np.maximum(actions, self.low32, out=actions)
         np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
-                                     c.reset_dt if reset_mode else c.dt, reset_mode)
+                                     c.reset_dt if reset_mode else c.dt, reset_mode, contact)
         if reset_mode and b.hit.all():  # no plan gets out of the contact: look further ahead
-            reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode)
+            reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode,
+                                         contact)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
         # (exponents below -60 clamped: their weights stay ~1e-26, and exp is slow on the
         # way to underflow)

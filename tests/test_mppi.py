@@ -9,7 +9,7 @@ import pytest
 import envs
 import mppi
 from mppi import (MPPI, SCAN_ANGLES, CostMap, MPPIConfig, collision_indicator,
-                  footprint_circles)
+                  contact_side, footprint_circles)
 
 
 def scan_of_points(points):
@@ -51,6 +51,29 @@ def test_collision_indicator_on_known_scans():
     assert not collision_indicator(bad)
     with pytest.raises(ValueError, match="1081"):
         collision_indicator(np.ones(10))
+
+
+def test_contact_side_on_known_scans():
+    # LiDAR 0.10 m ahead of the CG: x = 0.31 is ahead of it, x = -0.15 (beside it) behind
+    assert contact_side(scan_of_points([(0.1125 + 0.20, 0.0)])) == 1
+    assert contact_side(scan_of_points([(-0.15, 0.18)])) == -1
+    assert contact_side(scan_of_points([(0.1125 + 0.20, 0.0), (-0.15, 0.18)])) == 0
+    assert contact_side(scan_of_points([(1.0, 0.0)])) == 0  # no contact
+
+
+def test_a_rollout_cannot_drive_through_the_contact_it_starts_in():
+    p = MPPI(MPPIConfig(num_samples=2), seed=0)
+    scan = scan_of_points([(0.1125 + 0.19, 0.0)])  # a post touching the front circle
+    p.costmap.build(scan)
+    assert contact_side(scan) == 1
+    act = np.zeros((10, 2, 2), np.float32)
+    act[:, 0, 0], act[:, 0, 1] = 3.0, -1.0  # ahead past the post (in the model) / reverse
+    act[:, 1, 0] = 0.4189
+    free = p.rollout_reward(act, 0.0, 0.0, 0.1, reset_mode=True, contact=0)
+    blocked = p.rollout_reward(act, 0.0, 0.0, 0.1, reset_mode=True, contact=1)
+    assert blocked[1] == pytest.approx(free[1])   # reversing away: unchanged
+    assert blocked[0] < free[0]                   # ahead: it stays in the wall
+    assert blocked[1] > blocked[0]
 
 
 def test_cost_map_levels_against_hand_computed_values():
@@ -137,6 +160,15 @@ def test_model_rollout_against_hand_computed_values():
     act[:, 1, :] = 0.4
     *_, tan_d = p.predict(act, 1.0, 0.0, dt)
     assert math.atan(tan_d[0, 0]) == pytest.approx(0.032, rel=1e-4)
+    # with a friction limit the yaw rate is at most lateral_accel / |v|: 2.45 / 2 rad/s here,
+    # where the kinematic model alone turns at 2 tan(0.1) / L = 0.61 rad/s (unchanged) or, at
+    # full lock, 2 tan(0.4189) / L = 2.69 rad/s (limited)
+    act[:, 0, :], act[:, 1, :] = 2.0, 0.1
+    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.1, dt, lateral_accel=2.45)
+    assert yaw[-1, 0] == pytest.approx(2.0 * math.tan(0.1) / L * dt * T, rel=1e-4)
+    act[:, 1, :] = 0.4189
+    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.4189, dt, lateral_accel=2.45)
+    assert yaw[-1, 0] == pytest.approx(2.45 / 2.0 * dt * T, rel=1e-4)
     # in open space the reward is Eq. (2) alone: sum of w_v v
     p.costmap.build(np.full(1081, np.nan))
     act[:, 0, :], act[:, 1, :] = 2.0, 0.0
@@ -259,3 +291,27 @@ def test_reset_policy_leaves_a_parked_wall_contact_under_the_gap_delays(seed):
         _, info = env.reset()
     assert not info["reset_timeout"] and not info["collision"]
     assert info["reset_steps"] < 200  # 4 s (about 65 steps)
+
+
+def test_reset_policy_leaves_the_wall_with_saturating_tyres_and_the_gap_delays():
+    """With tyres that saturate, the car cannot turn tighter at speed: a reset policy that
+    plans full-speed turns (the kinematic model alone) slid along the wall inside the margin
+    until the cap, in 173 of 177 resets measured; the reset-mode friction limit
+    (MPPIConfig.reset_lateral_accel) plans turns the car can make."""
+    cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
+                         tyre_model="saturating", max_reset_steps=1000)
+    env = envs.make(cfg)
+    env.reset(seed=1)
+    steps = []
+    for heading in (0.0, 0.1):
+        for _ in range(300):
+            _, _, term, _, info = env.step(np.array([3.0, heading]))
+            if term:
+                break
+        assert term
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a reset timeout would warn
+            _, info = env.reset()
+        assert not info["collision"] and not info["reset_timeout"]
+        steps.append(info["reset_steps"])
+    print("reset steps", steps)

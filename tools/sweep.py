@@ -35,10 +35,9 @@ METHODS = {
     "mppi": ("mppi.py", []),
 }
 # the env's sim-to-real gap settings (envs/config.py): late readings and commands, noisier
-# sensors. Not --env.tyre-model saturating: together with these, the MPPI reset policy gets
-# stuck (1000-step resets, episodes that end at their first step); add it with --args.
+# sensors, tyres whose lateral force saturates at mu * normal load
 GAP_ARGS = ["--env.obs-delay", "1", "--env.action-delay", "1", "--env.lidar-noise", "0.03",
-            "--env.imu-noise", "0.05"]
+            "--env.imu-noise", "0.05", "--env.tyre-model", "saturating"]
 DONE = "done.json"
 
 
