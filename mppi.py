@@ -57,7 +57,8 @@ class MPPIConfig:
     than reversing out of it (|speed_min| * w_v per step)"""
     w_terminal: float = 10.0
     """weight of the terminal cost (beyond Eq. 2): the clearance level where the last
-    predicted state would be after another ``lookahead`` seconds straight on at its speed. A 0.1 s horizon sees 0.3 m at 3 m/s, less than the braking distance;
+    predicted state would be after another ``lookahead`` seconds straight on at its speed.
+    A 0.1 s horizon sees 0.3 m at 3 m/s, less than the braking distance;
     this term lets the planner turn or brake for a wall it would otherwise see too late"""
     lookahead: float = 0.2
     """s of straight travel at the last predicted speed for the terminal cost"""
@@ -146,11 +147,10 @@ def footprint_circles(length: float = 0.58, width: float = 0.31, margin: float =
     return np.array([-end, 0.0, end]), width / 2 + margin
 
 
-def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
-                        width: float = 0.31, lidar_x: float = 0.10) -> bool:
-    """I(d) of Eq. (2): a scan return inside the footprint capsule (see footprint_circles).
-    Only the scan is used, so the real car runs the same function; MPPI's cost map tests
-    predicted states against the same capsule."""
+def capsule_returns(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
+                    width: float = 0.31, lidar_x: float = 0.10) -> np.ndarray:
+    """x (m, ahead of the centre of gravity) of every scan return inside the footprint
+    capsule (see footprint_circles)."""
     scan = np.asarray(scan, dtype=np.float64)
     if scan.shape != (SCAN_BEAMS,):
         raise ValueError(f"scan must have {SCAN_BEAMS} ranges, got shape {scan.shape}")
@@ -158,27 +158,24 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
     reach = lidar_x + offsets[-1] + radius  # no return beyond this can touch the capsule
     with np.errstate(invalid="ignore"):
         near = np.flatnonzero((scan < reach) & (scan >= LIDAR_MIN_RANGE))
-    if near.size == 0:
-        return False
     r = scan[near]
     px, py = r * SCAN_COS[near] + lidar_x, r * SCAN_SIN[near]
     dx = px[:, None] - offsets[None, :]
-    return bool((dx * dx + py[:, None] ** 2 <= radius * radius).any())
+    return px[(dx * dx + py[:, None] ** 2 <= radius * radius).any(axis=1)]
 
 
-def contact_side(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
-                 width: float = 0.31, lidar_x: float = 0.10) -> int:
-    """Where the returns inside the footprint capsule lie along the car: +1 all ahead of the
-    centre of gravity, -1 all behind it, 0 both or none (see collision_indicator)."""
-    offsets, radius = footprint_circles(length, width, margin)
-    reach = lidar_x + offsets[-1] + radius
-    with np.errstate(invalid="ignore"):
-        near = np.flatnonzero((np.asarray(scan) < reach) & (np.asarray(scan) >= LIDAR_MIN_RANGE))
-    r = np.asarray(scan, dtype=np.float64)[near]
-    px, py = r * SCAN_COS[near] + lidar_x, r * SCAN_SIN[near]
-    dx = px[:, None] - offsets[None, :]
-    px = px[(dx * dx + py[:, None] ** 2 <= radius * radius).any(axis=1)]
-    ahead, behind = bool((px > 0).any()), bool((px < 0).any())
+def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 0.58,
+                        width: float = 0.31, lidar_x: float = 0.10) -> bool:
+    """I(d) of Eq. (2): a scan return inside the footprint capsule (see footprint_circles).
+    Only the scan is used, so the real car runs the same function; MPPI's cost map tests
+    predicted states against the same capsule."""
+    return capsule_returns(scan, margin, length, width, lidar_x).size > 0
+
+
+def contact_side(inside_x: np.ndarray) -> int:
+    """Where the returns inside the capsule (capsule_returns) lie along the car: +1 all ahead
+    of the centre of gravity, -1 all behind it, 0 both or none."""
+    ahead, behind = bool((inside_x > 0).any()), bool((inside_x < 0).any())
     return int(ahead) - int(behind) if ahead != behind else 0
 
 
@@ -485,12 +482,9 @@ class MPPI:
             raise ValueError(f"MPPI needs a finite speed and steering, got {speed}, {steering}")
         self.costmap.build(scan)
         # in collision now: the reset policy plans over a longer step to see its way out
-        contact = 0
-        if collision_indicator(scan, c.collision_margin, c.length, c.width, c.lidar_x):
-            self.since_collision = 0
-            contact = contact_side(scan, c.collision_margin, c.length, c.width, c.lidar_x)
-        else:
-            self.since_collision += 1
+        inside = capsule_returns(scan, c.collision_margin, c.length, c.width, c.lidar_x)
+        contact = contact_side(inside)  # in collision: where the wall is (see rollout_reward)
+        self.since_collision = 0 if inside.size else self.since_collision + 1
         reset_mode = self.since_collision < c.reset_hold
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
         # laid out (T, 2, K) as the rollout wants them

@@ -9,7 +9,7 @@ import pytest
 import envs
 import mppi
 from mppi import (MPPI, SCAN_ANGLES, CostMap, MPPIConfig, collision_indicator,
-                  contact_side, footprint_circles)
+                  capsule_returns, contact_side, footprint_circles)
 
 
 def scan_of_points(points):
@@ -55,17 +55,18 @@ def test_collision_indicator_on_known_scans():
 
 def test_contact_side_on_known_scans():
     # LiDAR 0.10 m ahead of the CG: x = 0.31 is ahead of it, x = -0.15 (beside it) behind
-    assert contact_side(scan_of_points([(0.1125 + 0.20, 0.0)])) == 1
-    assert contact_side(scan_of_points([(-0.15, 0.18)])) == -1
-    assert contact_side(scan_of_points([(0.1125 + 0.20, 0.0), (-0.15, 0.18)])) == 0
-    assert contact_side(scan_of_points([(1.0, 0.0)])) == 0  # no contact
+    assert contact_side(capsule_returns(scan_of_points([(0.1125 + 0.20, 0.0)]))) == 1
+    assert contact_side(capsule_returns(scan_of_points([(-0.15, 0.18)]))) == -1
+    both = scan_of_points([(0.1125 + 0.20, 0.0), (-0.15, 0.18)])
+    assert contact_side(capsule_returns(both)) == 0
+    assert contact_side(capsule_returns(scan_of_points([(1.0, 0.0)]))) == 0  # no contact
 
 
 def test_a_rollout_cannot_drive_through_the_contact_it_starts_in():
     p = MPPI(MPPIConfig(num_samples=2), seed=0)
     scan = scan_of_points([(0.1125 + 0.19, 0.0)])  # a post touching the front circle
     p.costmap.build(scan)
-    assert contact_side(scan) == 1
+    assert contact_side(capsule_returns(scan)) == 1
     act = np.zeros((10, 2, 2), np.float32)
     act[:, 0, 0], act[:, 0, 1] = 3.0, -1.0  # ahead past the post (in the model) / reverse
     act[:, 1, 0] = 0.4189
