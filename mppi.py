@@ -347,9 +347,9 @@ class MPPI:
         if b is None:
             f32 = np.float32
             b = self.by_shape[(T, K)] = SimpleNamespace(
-                tri=np.tri(T, dtype=f32), uniform=np.empty((2, T, K), f32),
-                actions=np.empty((T, 2, K), f32), step=np.empty((T, 2, K), f32),
-                xy=np.empty((T, 2, K), f32), hit=np.empty((T, K), bool),
+                uniform=np.empty((2, T, K), f32), actions=np.empty((T, 2, K), f32),
+                step=np.empty((T, 2, K), f32), weighted=np.empty((T, 2, K), f32),
+                hit=np.empty((T, K), bool),
                 toward=np.empty((T, K), bool),
                 **{name: np.empty((T, K), f32) for name in (
                     "v", "delta", "tan", "turn", "yaw", "heading", "cos", "sin", "r", "tmp")})
@@ -385,8 +385,8 @@ class MPPI:
             v += v_prev
             v_prev, d_prev = v, d
         # kinematic bicycle at the CG: rates in one go over the horizon, then the running sums
-        # as one matrix product with a lower triangle of ones (numpy's cumsum along the
-        # leading axis is ten times slower)
+        # row by row (numpy's cumsum along the leading axis is ten times slower, and a matrix
+        # product with a triangle of ones wakes BLAS threads: slower, and jittery)
         tan_d = np.tan(deltas, out=b.tan)
         turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
         turn *= f32(dt / c.wheelbase)
@@ -397,7 +397,10 @@ class MPPI:
             np.minimum(turn, limit, out=turn)
             np.negative(limit, out=limit)
             np.maximum(turn, limit, out=turn)
-        yaws = np.matmul(b.tri, turn, out=b.yaw)
+        yaws = b.yaw
+        yaws[:] = turn
+        for t in range(1, T):
+            yaws[t] += yaws[t - 1]
         heading = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.heading)
         np.arctan(heading, out=heading)
         heading += yaws
@@ -407,8 +410,9 @@ class MPPI:
         np.sin(heading, out=step[:, 1])
         step *= vs[:, None]
         step *= f32(dt)
-        xy = b.xy
-        np.matmul(b.tri, step.reshape(T, 2 * K), out=xy.reshape(T, 2 * K))
+        xy = step  # the positions, summed in place
+        for t in range(1, T):
+            xy[t] += xy[t - 1]
         xs, ys = xy[:, 0], xy[:, 1]
         xs -= f32(c.lidar_x)
         return xs, ys, yaws, vs, heading, tan_d
@@ -437,30 +441,33 @@ class MPPI:
         cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
         level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
         hit = np.greater_equal(level, 1.0, out=b.hit)
-        # the wall stops the car: while a rollout is still in the contact it started in (ahead:
-        # contact = +1, behind: -1), moving toward it keeps it there for the rest of the
-        # horizon (the model alone would let it drive through the wall and out the far side)
-        if contact:
-            toward = np.greater(vs * f32(contact), 0.0, out=b.toward)
-            start = hit[0].copy()
-            for t in range(T):
-                start &= hit[t]
-                stop = start & toward[t]
-                if stop.any():
-                    hit[t:] |= stop
-        # once clear, a new hit is a crash that lasts for the rest of the horizon
-        clear = ~hit[0]
-        for t in range(1, T):
-            crash = hit[t] & clear
-            if t + 1 < T:
-                clear |= ~hit[t]
-            if crash.any():
-                hit[t:] |= crash
-        np.copyto(level, 1.0, where=hit)
-        r = np.abs(vs, out=b.r)  # in collision: -(w_c |v| + w_stuck)
-        r *= f32(-c.w_c)
-        r -= f32(c.w_stuck)
-        np.copyto(r, np.multiply(vs, f32(c.w_v), out=b.tmp), where=~hit)  # clear: w_v v
+        if hit.any():  # (most solves in open space have no hit at all)
+            # the wall stops the car: while a rollout is still in the contact it started in (ahead:
+            # contact = +1, behind: -1), moving toward it keeps it there for the rest of the
+            # horizon (the model alone would let it drive through the wall and out the far side)
+            if contact:
+                toward = np.greater(vs * f32(contact), 0.0, out=b.toward)
+                start = hit[0].copy()
+                for t in range(T):
+                    start &= hit[t]
+                    stop = start & toward[t]
+                    if stop.any():
+                        hit[t:] |= stop
+            # once clear, a new hit is a crash that lasts for the rest of the horizon
+            clear = ~hit[0]
+            for t in range(1, T):
+                crash = hit[t] & clear
+                if t + 1 < T:
+                    clear |= ~hit[t]
+                if crash.any():
+                    hit[t:] |= crash
+            np.copyto(level, 1.0, where=hit)
+            r = np.abs(vs, out=b.r)  # in collision: -(w_c |v| + w_stuck)
+            r *= f32(-c.w_c)
+            r -= f32(c.w_stuck)
+            np.copyto(r, np.multiply(vs, f32(c.w_v), out=b.tmp), where=~hit)  # clear: w_v v
+        else:
+            r = np.multiply(vs, f32(c.w_v), out=b.r)
         level *= f32(c.w_clear)
         r -= level
         # terminal cost: the footprint carried on straight along the last heading. Straight,
@@ -514,7 +521,7 @@ class MPPI:
         # way to underflow)
         weight = np.exp(np.maximum((reward - reward.max()) / c.temperature, -60.0))
         weight /= weight.sum()
-        mean = (actions.reshape(2 * T, K) @ weight.astype(f32)).reshape(T, 2)
+        mean = np.multiply(actions, weight.astype(f32), out=b.weighted).sum(axis=2)
         first = mean[0].astype(np.float64)
         self.mean = np.concatenate((mean[1:], mean[-1:])).astype(np.float64)  # warm start
         return first
