@@ -71,9 +71,9 @@ class MPPIConfig:
     curved wall follows a car backing along it: within 10 x 50 ms no sample got clear, every
     plan then only paid the in-collision cost, the standing-still warm start won every solve
     and the car parked in the margin for good (the 1000-step resets of the sim-to-real gap
-    runs). Not always: a longer step also lets plans that start in contact push on through
-    the wall (a contact at the start is not a crash), which stalled resets on the emulated
-    car"""
+    runs). Only then, not for every reset-mode solve: with the longer step always, plans
+    that start in contact pushed on through the wall and stalled resets on the emulated car
+    (see the contact rule in rollout_reward)"""
     reset_lateral_accel: float = 2.45
     """m/s^2, the most lateral acceleration the reset-mode model allows (mu g on the paper's
     floor, mu = 0.25): yaw rate at most this / |v|. With tyres that saturate, the car cannot

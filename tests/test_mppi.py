@@ -231,13 +231,12 @@ def test_inconsistent_settings_are_refused():
             MPPI(MPPIConfig(**kw))
 
 
-def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
-    env = envs.make(envs.EnvConfig(max_reset_steps=1000))
-    env.reset(seed=3)
+def crash_and_reset(env, headings):
+    """Drive full speed into the wall at each steering angle in turn (this small, it turns on a
+    circle wider than the arena, so every approach ends in a contact), then let the reset
+    policy restore a restartable state; fails on a reset timeout. Returns the reset steps."""
     steps = []
-    # head-on and at angles, full speed into the wall: steering this small turns on a circle
-    # wider than the arena, so every approach ends in a contact
-    for heading in (0.0, 0.1, -0.1):
+    for heading in headings:
         for _ in range(300):
             _, _, term, _, info = env.step(np.array([3.0, heading]))
             if term:
@@ -248,8 +247,15 @@ def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
             _, info = env.reset()
         assert not info["collision"] and not info["reset_timeout"]
         steps.append(info["reset_steps"])
-    assert max(steps) < 1000  # 20 s
     print("reset steps", steps)
+    return steps
+
+
+def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
+    env = envs.make(envs.EnvConfig(max_reset_steps=1000))
+    env.reset(seed=3)
+    steps = crash_and_reset(env, (0.0, 0.1, -0.1))  # head-on and at angles
+    assert max(steps) < 1000  # 20 s
 
 
 def test_base_policy_interface_takes_a_reading():
@@ -303,16 +309,4 @@ def test_reset_policy_leaves_the_wall_with_saturating_tyres_and_the_gap_delays()
                          tyre_model="saturating", max_reset_steps=1000)
     env = envs.make(cfg)
     env.reset(seed=1)
-    steps = []
-    for heading in (0.0, 0.1):
-        for _ in range(300):
-            _, _, term, _, info = env.step(np.array([3.0, heading]))
-            if term:
-                break
-        assert term
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # a reset timeout would warn
-            _, info = env.reset()
-        assert not info["collision"] and not info["reset_timeout"]
-        steps.append(info["reset_steps"])
-    print("reset steps", steps)
+    crash_and_reset(env, (0.0, 0.1))
