@@ -102,6 +102,14 @@ def table(runs: list[Run], title: str) -> str:
     return "\n".join(rows) + "\n"
 
 
+def save(fig, path: str) -> None:
+    """Lay out, write (PNG, 110 dpi) and close a figure."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> None:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -125,9 +133,7 @@ def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> Non
     ax.set_title(f"{title}: return per episode, mean and min-max over seeds")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def arena(ax, radius: float) -> None:
@@ -168,9 +174,7 @@ def plot_paths(run: Run, title: str, path: str, radius: float, per_panel: int = 
         rets = [run.returns[e - 1] for e in eps if e - 1 < len(run.returns)]
         ax.set_title(f"{name}: episodes {eps[0]}-{eps[-1]}\nreturn {np.mean(rets):.0f}", fontsize=9)
     fig.suptitle(f"{title}: {run.method}, seed {run.seed} (x = end of episode)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
     return True
 
 
@@ -192,9 +196,7 @@ def plot_eval(run: Run, mppi: Run | None, title: str, path: str, radius: float,
         draw_paths(ax, fs)
         ax.set_title(f"{name}\nmean return {np.mean(r):.0f} over {len(r)} episodes", fontsize=9)
     fig.suptitle(f"{title}: inference, {len(files[:n])} episodes each")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
     return True
 
 
@@ -218,9 +220,7 @@ def plot_comparison(sweeps: dict[str, list[Run]], path: str) -> None:
     ax.set_title("mean ± std over seeds, per sweep")
     ax.grid(axis="y", alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def main(argv=None) -> int:
