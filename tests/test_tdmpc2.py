@@ -202,7 +202,7 @@ def test_deadline_always_returns_an_action():
 # --- end-to-end -----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """3 episodes of <= 20 steps, 40 warm-up steps: a burst of updates, then one per step."""
+    """4 episodes of <= 20 steps, 40 warm-up steps: a burst of updates, then one per step."""
     cwd = tmp_path_factory.mktemp("train")
     return (cwd, *train(run, cwd, "--total-episodes", "4", *TINY))
 
