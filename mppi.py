@@ -557,6 +557,34 @@ def _baseline_args():
     return Args
 
 
+def baseline_planner(env_cfg, temperature: float = 0.1, num_samples: int = 1024,
+                     seed: int | None = None, **overrides) -> MPPI:
+    """The non-learning baseline: the base policy's MPPI at the baseline's temperature (the
+    paper's 0.1), with the env's command bounds and collision margin. ``overrides`` are
+    MPPIConfig fields (tools/calibrate.py switches additions off with them)."""
+    return MPPI(MPPIConfig(temperature=temperature, num_samples=num_samples,
+                           speed_min=env_cfg.speed_min, speed_max=env_cfg.speed_max,
+                           steer_max=env_cfg.steer_max,
+                           collision_margin=env_cfg.collision_margin, **overrides), seed=seed)
+
+
+def drive_episode(env, planner: MPPI) -> dict:
+    """One episode of the baseline: ``planner`` drives from the env's current reading until the
+    episode ends. Returns its return, length, mean speed, whether it ended in a collision and
+    the last step's info."""
+    ep_return, ep_len, speed_sum = 0.0, 0, 0.0
+    while True:
+        r = env.unwrapped.reading
+        obs, reward, terminated, truncated, info = env.step(planner.solve(r.scan, r.speed,
+                                                                          r.steering))
+        ep_return += reward
+        ep_len += 1
+        speed_sum += info["speed"]
+        if terminated or truncated:
+            return {"return": ep_return, "length": ep_len, "mean_speed": speed_sum / ep_len,
+                    "collision": bool(terminated), "info": info}
+
+
 def main() -> None:
     import os
     import random
@@ -571,10 +599,7 @@ def main() -> None:
     if args.total_episodes < 1:
         sys.exit(f"error: --total-episodes must be >= 1, got {args.total_episodes}")
     try:
-        planner = MPPI(MPPIConfig(temperature=args.temperature, num_samples=args.num_samples,
-                                  speed_min=args.env.speed_min, speed_max=args.env.speed_max,
-                                  steer_max=args.env.steer_max,
-                                  collision_margin=args.env.collision_margin), seed=args.seed)
+        planner = baseline_planner(args.env, args.temperature, args.num_samples, args.seed)
         env = envs.make(args.env, residual=False, real=args.real, real_car=args.real_car,
                         render_mode="rgb_array" if args.capture_video else None)
     except (ValueError, envs.RealCarUnavailable) as e:
@@ -591,25 +616,17 @@ def main() -> None:
     try:
         obs, info = env.reset(seed=args.seed)
         for episode in range(1, args.total_episodes + 1):
-            ep_return, ep_len, speed_sum = 0.0, 0, 0.0
-            while True:
-                r = env.unwrapped.reading
-                action = planner.solve(r.scan, r.speed, r.steering)
-                obs, reward, terminated, truncated, info = env.step(action)
-                global_step += 1
-                ep_return += reward
-                ep_len += 1
-                speed_sum += info["speed"]
-                if terminated or truncated:
-                    break
-            collisions += int(terminated)
+            ep = drive_episode(env, planner)
+            ep_return, ep_len, info = ep["return"], ep["length"], ep["info"]
+            global_step += ep_len
+            collisions += int(ep["collision"])
             if "episode_path" in info:
                 np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
             sps = global_step / (time.time() - start)
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
-            writer.add_scalar("charts/mean_speed", speed_sum / ep_len, global_step)
+            writer.add_scalar("charts/mean_speed", ep["mean_speed"], global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             obs, info = env.reset()

@@ -28,12 +28,13 @@ def env_id(real: bool = False) -> str:
     return REAL_ID if real else SIM_ID
 
 
-def base_policy(cfg: EnvConfig) -> mppi.MPPI:
-    """The paper's base / reset policy: MPPI at the configured (small) temperature."""
+def base_policy(cfg: EnvConfig, **overrides) -> mppi.MPPI:
+    """The paper's base / reset policy: MPPI at the configured (small) temperature.
+    ``overrides`` are MPPIConfig fields (tools/calibrate.py switches additions off with them)."""
     return mppi.MPPI(mppi.MPPIConfig(temperature=cfg.base_temperature,
                                      num_samples=cfg.base_samples, speed_min=cfg.speed_min,
                                      speed_max=cfg.speed_max, steer_max=cfg.steer_max,
-                                     collision_margin=cfg.collision_margin))
+                                     collision_margin=cfg.collision_margin, **overrides))
 
 
 def indicator(cfg: EnvConfig):
