@@ -66,7 +66,8 @@ class MPPIConfig:
     """s per prediction step in reset mode (in collision now, or within reset_hold solves of
     it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
     reset_dt_far: float = 0.1
-    """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision.
+    """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision
+    (0 = never re-plan).
     From rest beside the wall, reverse speed builds up with a 0.26 s time constant and the
     curved wall follows a car backing along it: within 10 x 50 ms no sample got clear, every
     plan then only paid the in-collision cost, the standing-still warm start won every solve
@@ -81,7 +82,10 @@ class MPPIConfig:
     slides along it in the margin for good (0 = no limit)"""
     reset_face: float = 0.6
     """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
-    ends facing open space instead of reversing blind into the wall behind"""
+    ends facing open space instead of reversing blind into the wall behind (0 = off)"""
+    contact_rule: bool = True
+    """in reset mode, a rollout still in the contact it started in cannot move toward it
+    (see rollout_reward)"""
     reset_hold: int = 10
     """solves that reset mode lasts after the last collision (hysteresis)"""
     collision_margin: float = 0.05
@@ -108,13 +112,13 @@ class MPPIConfig:
         for name in ("num_samples", "horizon"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MPPIConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("temperature", "dt", "reset_dt", "reset_dt_far", "resolution", "extent",
+        for name in ("temperature", "dt", "reset_dt", "resolution", "extent",
                      "steer_max", "speed_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
         for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
-                     "reset_face", "reset_lateral_accel",
+                     "reset_face", "reset_lateral_accel", "reset_dt_far",
                      "w_terminal", "lookahead",
                      "collision_margin"):
             v = getattr(self, name)
@@ -474,7 +478,7 @@ class MPPI:
         # not on the model's arc: on this floor the car turns far wider than the kinematic
         # model believes, and a planner trusting the arc runs into the wall
         reach = vs[-1] * f32(c.lookahead)
-        if reset_mode:  # recovering: end the plan facing open space, whichever way it drove
+        if reset_mode and c.reset_face > 0:  # recovering: end the plan facing open space
             reach = np.maximum(reach, f32(c.reset_face))
         h = heading[-1]
         tx, ty = xs[-1] + reach * np.cos(h), ys[-1] + reach * np.sin(h)
@@ -490,7 +494,8 @@ class MPPI:
         self.costmap.build(scan)
         # in collision now: the reset policy plans over a longer step to see its way out
         inside = capsule_returns(scan, c.collision_margin, c.length, c.width, c.lidar_x)
-        contact = contact_side(inside)  # in collision: where the wall is (see rollout_reward)
+        # in collision: where the wall is (see rollout_reward)
+        contact = contact_side(inside) if c.contact_rule else 0
         self.since_collision = 0 if inside.size else self.since_collision + 1
         reset_mode = self.since_collision < c.reset_hold
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
@@ -513,7 +518,7 @@ class MPPI:
         np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode, contact)
-        if reset_mode and b.hit.all():  # no plan gets out of the contact: look further ahead
+        if reset_mode and c.reset_dt_far > 0 and b.hit.all():  # no plan gets out: look further
             reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode,
                                          contact)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
