@@ -63,6 +63,10 @@ def parse(argv=None) -> argparse.Namespace:
                         "e.g. --mppi w_clear=0 (repeatable)")
     p.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE",
                    help="an EnvConfig field for every cell, e.g. --env mu=0.3 (repeatable)")
+    p.add_argument("--driver", choices=["mppi", "random"], default="mppi",
+                   help="who drives the episodes: the MPPI baseline, or uniform random commands "
+                        "held for 10 steps (a learner's warm-up: many varied crashes, each "
+                        "followed by a reset, to measure the reset policy)")
     p.add_argument("--report", action="store_true", help="only write the table and figure")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.workers < 1:
@@ -98,9 +102,26 @@ def cell_name(setting: str, radius: float, tyre: str, seed: int) -> str:
     return f"{setting}__R{radius:.2f}__{tyre}__s{seed}"
 
 
+def random_episode(env, rng, hold: int = 10) -> dict:
+    """One episode of uniform random commands, each held for ``hold`` steps (the same measures
+    as mppi.drive_episode)."""
+    low, high = env.unwrapped.cmd_low, env.unwrapped.cmd_high
+    ep_return, ep_len, speed_sum = 0.0, 0, 0.0
+    while True:
+        if ep_len % hold == 0:
+            action = rng.uniform(low, high)
+        _, reward, terminated, truncated, info = env.step(action)
+        ep_return += reward
+        ep_len += 1
+        speed_sum += info["speed"]
+        if terminated or truncated:
+            return {"return": ep_return, "length": ep_len, "mean_speed": speed_sum / ep_len,
+                    "collision": bool(terminated), "info": info}
+
+
 def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
-             mppi_overrides: dict, env_overrides: dict) -> dict:
-    """Drive the baseline for ``episodes`` episodes in one arena; per-episode records."""
+             mppi_overrides: dict, env_overrides: dict, driver: str = "mppi") -> dict:
+    """Drive ``episodes`` episodes in one arena (the baseline, or random commands); records."""
     import envs
     import mppi
     fields = dict(env_overrides, wall_radius=radius, tyre_model=tyre)
@@ -109,10 +130,12 @@ def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
     cfg = envs.EnvConfig(**fields)
     env = envs.make(cfg, base=envs.base_policy(cfg, **mppi_overrides))
     planner = mppi.baseline_planner(cfg, seed=seed, **mppi_overrides)
+    rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     records, t0, driven = [], time.time(), 0
     for _ in range(episodes):
-        ep = mppi.drive_episode(env, planner)
+        ep = (mppi.drive_episode(env, planner) if driver == "mppi"
+              else random_episode(env, rng))
         _, info = env.reset()  # reset-free: the base policy drives to a restartable state
         driven += ep["length"] + info["reset_steps"]
         records.append({"return": round(ep["return"], 3), "length": ep["length"],
@@ -121,7 +144,7 @@ def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
                         "reset_capped": bool(info["reset_timeout"])})
     env.close()
     return {"setting": setting, "radius": radius, "tyre": tyre, "seed": seed,
-            "episodes": episodes, "mppi": mppi_overrides, "env": env_overrides,
+            "episodes": episodes, "driver": driver, "mppi": mppi_overrides, "env": env_overrides,
             "seconds": round(time.time() - t0, 1), "driven_steps": driven,
             "commit": _commit(), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
             "records": records}
@@ -138,7 +161,7 @@ def _commit() -> str:
 def _run_and_save(a_dict: dict, setting, radius, tyre, seed) -> str:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     result = run_cell(setting, radius, tyre, seed, a_dict["episodes"], a_dict["mppi"],
-                      a_dict["env"])
+                      a_dict["env"], a_dict["driver"])
     path = os.path.join(a_dict["out"], "cells", cell_name(setting, radius, tyre, seed) + ".json")
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
@@ -320,9 +343,14 @@ def report(out: str) -> str:
     rows = summarise(load_cells(out))
     if not rows:
         return f"no finished cells in {out}"
+    cells = load_cells(out)
     commits = sorted({c for r in rows for c in r["commits"]})
-    best = pick(rows)
-    text = (f"MPPI baseline calibration, {sum(r['episodes'] for r in rows)} episodes, "
+    drivers = sorted({c.get("driver", "mppi") for c in cells})
+    overrides = sorted({json.dumps(c.get("mppi", {})) for c in cells})
+    best = pick(rows) if drivers == ["mppi"] else None
+    who = "MPPI baseline" if drivers == ["mppi"] else "random commands (resets by MPPI)"
+    text = (f"{who}, MPPI overrides {', '.join(overrides)}, "
+            f"{sum(r['episodes'] for r in rows)} episodes, "
             f"commit(s) {', '.join(commits)}, written {time.strftime('%Y-%m-%d')} by "
             f"tools/calibrate.py\n\n" + table(rows) + "\n\n"
             + (f"Pick (smallest plain linear-tyre radius meeting the criterion): "
@@ -342,7 +370,8 @@ def main(argv=None) -> int:
             os.path.join(a.out, "cells", cell_name(*c) + ".json"))]
         print(f"calibration {a.out}: {len(cells)} cells, {len(cells) - len(todo)} already done, "
               f"{len(todo)} to run on {a.workers} workers", flush=True)
-        shared = {"episodes": a.episodes, "mppi": a.mppi, "env": a.env, "out": a.out}
+        shared = {"episodes": a.episodes, "mppi": a.mppi, "env": a.env, "out": a.out,
+                  "driver": a.driver}
         t0 = time.time()
         with ProcessPoolExecutor(a.workers) as pool:
             futures = {pool.submit(_run_and_save, shared, *c): c for c in todo}
