@@ -62,6 +62,13 @@ class EnvConfig:
     """sim-to-real gap: commands take effect this many control steps late"""
     tyre_model: str = "linear"
     """'linear' (F1TENTH-Gym) or 'saturating' (lateral force limited by mu * normal load)"""
+    dynamics: str = "gym"
+    """'gym': F1TENTH-Gym's (gymnasium branch) single-track model as it is: input constraints at
+    every RK4 stage, the steering angle never clamped (it overshoots the 0.4189 rad limit by up to
+    about 0.013 rad), and below 0.5 m/s its centre-of-gravity kinematic model with yaw rate and
+    slip angle integrated. 'corrected': the constraints once per 10 ms step, the angle clamped at
+    the servo limit after it, and below 0.5 m/s yaw' = v tan(delta) / L with yaw rate and slip
+    angle reset to the kinematic values after each step (this project's sim before issue 12)"""
     pause_brake: bool = False
     """brake the simulated car to a stop while the learner updates (as the real car does)"""
 
@@ -100,4 +107,7 @@ class EnvConfig:
         if self.tyre_model not in ("linear", "saturating"):
             raise ValueError(f"EnvConfig.tyre_model must be 'linear' or 'saturating', "
                              f"got {self.tyre_model!r}")
+        if self.dynamics not in ("gym", "corrected"):
+            raise ValueError(f"EnvConfig.dynamics (--env.dynamics) must be 'gym' or 'corrected', "
+                             f"got {self.dynamics!r}")
         return self

@@ -77,20 +77,32 @@ def constrain(delta: float, v: float, sv: float, accel: float, p: VehicleParams 
     return sv, accel
 
 
-def derivatives(s, sv: float, accel: float, mu: float, saturating: bool, p: VehicleParams = P):
+def derivatives(s, sv: float, accel: float, mu: float, saturating: bool,
+                corrected: bool = False, p: VehicleParams = P):
     """Single-track model, state s = (x, y, delta, v, yaw, yaw_rate, beta), inputs already
     constrained. Linear tyres F_y = mu * C * F_z * alpha (F1TENTH-Gym, algebraically the same
     as its closed form) or saturating F_y = mu * F_z * tanh(C * alpha). Kinematic whenever
-    v < 0.5 (signed switch: reversing stays kinematic, where the dynamic form is unstable)."""
+    v < 0.5 (signed switch, as the gym's gymnasium branch: reversing stays kinematic, where the
+    dynamic form is unstable). The kinematic branch is the gym's centre-of-gravity model, whose
+    yaw rate and slip angle states are integrated (yaw' = v cos(beta_k) tan(delta) / L with
+    beta_k = atan(lr tan(delta) / L), beta' = d beta_k / dt, yaw rate' from the state's beta);
+    ``corrected``: yaw' = v tan(delta) / L, beta' = 0 (the caller resets yaw rate and beta)."""
     x, y, delta, v, yaw, r, beta = s
     lwb = p.lf + p.lr
     if v < 0.5:
         tan_d = math.tan(delta)
-        beta_k = math.atan(tan_d * p.lr / lwb)
-        cd = math.cos(delta)
+        k = tan_d * p.lr / lwb
+        beta_k = math.atan(k)
+        cd2 = math.cos(delta) ** 2
+        if corrected:
+            return (v * math.cos(yaw + beta_k), v * math.sin(yaw + beta_k), sv, accel,
+                    v * tan_d / lwb, accel * tan_d / lwb + v * sv / (lwb * cd2), 0.0)
+        beta_dot = p.lr * sv / (lwb * cd2 * (1.0 + k * k))
+        cb, sb = math.cos(beta), math.sin(beta)
         return (v * math.cos(yaw + beta_k), v * math.sin(yaw + beta_k), sv, accel,
-                v * tan_d / lwb,
-                accel * tan_d / lwb + v * sv / (lwb * cd * cd), 0.0)
+                v * math.cos(beta_k) * tan_d / lwb,
+                (accel * cb * tan_d - v * sb * tan_d * beta_dot + v * cb * sv / cd2) / lwb,
+                beta_dot)
     fzf = p.m * (G * p.lr - accel * p.h) / lwb  # normal loads with load transfer
     fzr = p.m * (G * p.lf + accel * p.h) / lwb
     af = delta - beta - p.lf * r / v  # slip angles
@@ -105,18 +117,28 @@ def derivatives(s, sv: float, accel: float, mu: float, saturating: bool, p: Vehi
             (p.lf * fyf - p.lr * fyr) / p.I, (fyf + fyr) / (p.m * v) - r)
 
 
-def rk4(s, sv, accel, dt, mu, saturating):
-    """One classic Runge-Kutta step with the inputs held (written out: this is the hot path)."""
-    f = derivatives
+def rk4(s, sv, accel, dt, mu, saturating, corrected=False):
+    """One classic Runge-Kutta step with the inputs held (written out: this is the hot path).
+    As in F1TENTH-Gym, sv and accel are the low-level controller's raw outputs and every stage
+    constrains them with its own state (so delta may pass the steering limit within a step and
+    stays there until the controller turns back); ``corrected``: they are constrained already
+    and the corrected kinematic branch is used."""
     h = 0.5 * dt
     x0, x1, x2, x3, x4, x5, x6 = s
-    a = f(s, sv, accel, mu, saturating)
+    if corrected:
+        def f(st):
+            return derivatives(st, sv, accel, mu, saturating, True)
+    else:
+        def f(st):
+            u1, u2 = constrain(st[2], st[3], sv, accel)
+            return derivatives(st, u1, u2, mu, saturating)
+    a = f(s)
     b = f((x0 + h * a[0], x1 + h * a[1], x2 + h * a[2], x3 + h * a[3], x4 + h * a[4],
-           x5 + h * a[5], x6 + h * a[6]), sv, accel, mu, saturating)
+           x5 + h * a[5], x6 + h * a[6]))
     c = f((x0 + h * b[0], x1 + h * b[1], x2 + h * b[2], x3 + h * b[3], x4 + h * b[4],
-           x5 + h * b[5], x6 + h * b[6]), sv, accel, mu, saturating)
+           x5 + h * b[5], x6 + h * b[6]))
     d = f((x0 + dt * c[0], x1 + dt * c[1], x2 + dt * c[2], x3 + dt * c[3], x4 + dt * c[4],
-           x5 + dt * c[5], x6 + dt * c[6]), sv, accel, mu, saturating)
+           x5 + dt * c[5], x6 + dt * c[6]))
     w = dt / 6.0
     return (x0 + w * (a[0] + 2 * b[0] + 2 * c[0] + d[0]), x1 + w * (a[1] + 2 * b[1] + 2 * c[1] + d[1]),
             x2 + w * (a[2] + 2 * b[2] + 2 * c[2] + d[2]), x3 + w * (a[3] + 2 * b[3] + 2 * c[3] + d[3]),
@@ -171,6 +193,7 @@ class SimCar:
     def __init__(self, cfg: EnvConfig):
         self.cfg = cfg.validate()
         self.saturating = cfg.tyre_model == "saturating"
+        self.corrected = cfg.dynamics == "corrected"
         self.rng = np.random.default_rng()
         self.state = (0.0,) * 7
         self.t = 0.0
@@ -244,14 +267,17 @@ class SimCar:
         delayed = self.steer_buffer[0]
         self.steer_buffer.append(steering)
         accel, sv = pid(speed, delayed, s[3], s[2])
-        sv, accel = constrain(s[2], s[3], sv, accel)
-        new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating)
-        if not P.s_min <= new[2] <= P.s_max:  # the servo stops at its limit
-            new = new[:2] + (min(max(new[2], P.s_min), P.s_max),) + new[3:]
-        if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
-            tan_d = math.tan(new[2])
-            beta = math.atan(tan_d * P.lr / (P.lf + P.lr))
-            new = new[:5] + (new[3] * tan_d / (P.lf + P.lr), beta)
+        if not self.corrected:  # F1TENTH-Gym: constrained inside the dynamics, never clamped
+            new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating)
+        else:
+            sv, accel = constrain(s[2], s[3], sv, accel)
+            new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating, True)
+            if not P.s_min <= new[2] <= P.s_max:  # the servo stops at its limit
+                new = new[:2] + (min(max(new[2], P.s_min), P.s_max),) + new[3:]
+            if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
+                tan_d = math.tan(new[2])
+                beta = math.atan(tan_d * P.lr / (P.lf + P.lr))
+                new = new[:5] + (new[3] * tan_d / (P.lf + P.lr), beta)
         R, Rin = self.cfg.wall_radius, self.cfg.inner_radius
         self.contact = footprint_hits_wall(new[0], new[1], new[4], R, Rin)
         if self.contact:

@@ -186,7 +186,8 @@ def test_bad_settings_are_refused_with_the_field_named():
     for kw, field in [({"wall_radius": 0.0}, "wall_radius"), ({"history": 0}, "history"),
                       ({"mu": -0.1}, "mu"), ({"tyre_model": "magic"}, "tyre_model"),
                       ({"speed_min": 4.0}, "speed_min"), ({"obs_delay": -1}, "obs_delay"),
-                      ({"mu": float("nan")}, "mu")]:
+                      ({"mu": float("nan")}, "mu"),
+                      ({"dynamics": "exact"}, "--env.dynamics")]:
         with pytest.raises(ValueError, match=field):
             envs.make(EnvConfig(**kw))
 

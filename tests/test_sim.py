@@ -8,6 +8,7 @@ import pytest
 from envs import EnvConfig
 from envs.sim import (P, SCAN_ANGLES, SimCar, constrain, derivatives, footprint_hits_wall,
                       pid, ray_ranges, rk4)
+from gym_reference import GymCar
 
 G = 9.81
 L = P.lf + P.lr
@@ -19,18 +20,34 @@ def quiet(**kw):
 
 
 def test_kinematic_regime_matches_hand_computed_rates():
-    # below 0.5 m/s: yaw' = v tan(delta) / L, position along yaw + atan(lr/L tan(delta))
-    v, delta, yaw = 0.3, 0.2, 0.4
-    d = derivatives((0.0, 0.0, delta, v, yaw, 0.0, 0.0), sv=0.5, accel=1.0, mu=0.25,
+    # below 0.5 m/s, F1TENTH-Gym's centre-of-gravity kinematic model: position along
+    # yaw + beta_k with beta_k = atan(lr/L tan(delta)), yaw' = v cos(beta_k) tan(delta) / L,
+    # beta' = d beta_k / dt, and the yaw rate state follows the state's own beta
+    v, delta, yaw, beta = 0.3, 0.2, 0.4, 0.05
+    d = derivatives((0.0, 0.0, delta, v, yaw, 0.7, beta), sv=0.5, accel=1.0, mu=0.25,
                     saturating=False)
-    beta = math.atan(math.tan(0.2) * 0.17145 / 0.3302)
-    assert d[0] == pytest.approx(0.3 * math.cos(0.4 + beta))
-    assert d[1] == pytest.approx(0.3 * math.sin(0.4 + beta))
+    beta_k = math.atan(math.tan(0.2) * 0.17145 / 0.3302)
+    assert d[0] == pytest.approx(0.3 * math.cos(0.4 + beta_k))
+    assert d[1] == pytest.approx(0.3 * math.sin(0.4 + beta_k))
+    assert d[4] == pytest.approx(0.3 * math.cos(beta_k) * math.tan(0.2) / 0.3302)
+    # d/dt atan(c tan(delta)) = c sv / (cos^2(delta) (1 + c^2 tan^2(delta))), c = lr / L
+    c = 0.17145 / 0.3302
+    beta_rate = c * 0.5 / (math.cos(0.2) ** 2 * (1 + (c * math.tan(0.2)) ** 2))
+    assert d[6] == pytest.approx(beta_rate)
+    # yaw rate' = (a cos(beta) tan(delta) - v sin(beta) tan(delta) beta' + v cos(beta) sv / cos^2) / L
+    assert d[5] == pytest.approx((1.0 * math.cos(0.05) * math.tan(0.2)
+                                  - 0.3 * math.sin(0.05) * math.tan(0.2) * beta_rate
+                                  + 0.3 * math.cos(0.05) * 0.5 / math.cos(0.2) ** 2) / 0.3302)
+    assert d[2] == 0.5 and d[3] == 1.0
+    # the corrected variant: yaw' = v tan(delta) / L, yaw rate' = a tan/L + v sv / (L cos^2),
+    # beta' = 0 (yaw rate and beta are reset after each step instead)
+    d = derivatives((0.0, 0.0, delta, v, yaw, 0.7, beta), sv=0.5, accel=1.0, mu=0.25,
+                    saturating=False, corrected=True)
+    assert d[0] == pytest.approx(0.3 * math.cos(0.4 + beta_k))
     assert d[4] == pytest.approx(0.3 * math.tan(0.2) / 0.3302)
-    # yaw rate' = a tan(delta)/L + v sv / (L cos^2 delta)
     assert d[5] == pytest.approx(1.0 * math.tan(0.2) / 0.3302
                                  + 0.3 * 0.5 / (0.3302 * math.cos(0.2) ** 2))
-    assert d[2] == 0.5 and d[3] == 1.0 and d[6] == 0.0
+    assert d[6] == 0.0
 
 
 def test_reversing_stays_kinematic_and_stable():
@@ -38,10 +55,23 @@ def test_reversing_stays_kinematic_and_stable():
     car.start(0)
     for _ in range(150):  # 3 s of reversing at -1 m/s with the wheel turned
         car.step(-1.0, 0.3)
-    _, _, delta, v, _, r, _ = car.state
+    _, _, delta, v, _, r, beta = car.state
     assert v == pytest.approx(-1.0, abs=0.05)
-    assert r == pytest.approx(v * math.tan(delta) / L, rel=1e-6)  # the kinematic yaw rate
+    # F1TENTH-Gym integrates yaw rate and slip angle in the kinematic branch; from rest they
+    # stay on the kinematic values beta_k = atan(lr/L tan(delta)), v cos(beta_k) tan(delta) / L
+    beta_k = math.atan(math.tan(delta) * P.lr / L)
+    assert beta == pytest.approx(beta_k, rel=1e-6)
+    assert r == pytest.approx(v * math.cos(beta_k) * math.tan(delta) / L, rel=1e-6)
     assert abs(r) < 2.0
+    # the corrected variant resets them to v tan(delta) / L and beta_k after every step
+    car = SimCar(quiet(wall_radius=20.0, dynamics="corrected"))
+    car.start(0)
+    for _ in range(150):
+        car.step(-1.0, 0.3)
+    _, _, delta, v, _, r, beta = car.state
+    assert v == pytest.approx(-1.0, abs=0.05)
+    assert r == pytest.approx(v * math.tan(delta) / L, rel=1e-12)
+    assert beta == pytest.approx(math.atan(math.tan(delta) * P.lr / L), rel=1e-12)
 
 
 def test_straight_line_acceleration_follows_the_low_level_controller():
@@ -91,6 +121,51 @@ def test_steady_circle_radius_matches_the_linear_single_track_solution():
     assert d == pytest.approx(delta, abs=0.033)  # bang-bang steering chatters within one step
     assert vv == pytest.approx(3.0, abs=1e-3)
     assert vv / rr == pytest.approx(radius, rel=0.08)
+
+
+# 12 s of mixed driving: speed up, full lock left then right at 3 m/s, brake below the 0.5 m/s
+# kinematic switch and turn there, reverse at full lock, drive off again
+MIXED_COMMANDS = ([(3.0, 0.0)] * 75 + [(3.0, 0.4189)] * 100 + [(3.0, -0.4189)] * 100
+                  + [(0.3, 0.2)] * 60 + [(0.3, -0.4189)] * 40 + [(-1.0, 0.4189)] * 75
+                  + [(-1.0, -0.3)] * 25 + [(2.0, 0.1)] * 75 + [(2.5, -0.4189)] * 50)
+
+
+def replay_mixed_commands(**settings):
+    """(project car states, reference states) after every control step, wall out of reach."""
+    car = SimCar(quiet(wall_radius=1000.0, **settings))
+    car.start(0)
+    ref = GymCar(car.state[0], car.state[1], car.state[4], mu=0.25)
+    ours, theirs = [], []
+    for cmd in MIXED_COMMANDS:
+        car.step(*cmd)
+        ref.physics_step(*cmd)
+        ref.physics_step(*cmd)
+        ours.append(car.state)
+        theirs.append(ref.state.copy())
+        assert not car.info()["contact"]
+    diff = np.array(ours) - np.array(theirs)
+    diff[:, 4] = np.remainder(diff[:, 4] + math.pi, 2 * math.pi) - math.pi  # the gym wraps yaw
+    return np.array(ours), np.array(theirs), diff
+
+
+def test_default_car_replays_f1tenth_gym_exactly():
+    ours, theirs, diff = replay_mixed_commands()  # default settings
+    assert len(MIXED_COMMANDS) * 0.02 >= 12.0
+    # the sequence exercises what it is meant to: both limits, overshoot, kinematic, reverse
+    assert theirs[:, 2].max() > 0.4189 + 0.01 and theirs[:, 2].min() < -0.4189 - 0.01
+    assert theirs[:, 3].max() > 2.9 and theirs[:, 3].min() < -0.9
+    v = theirs[:, 3]
+    assert np.sum((v >= 0) & (v < 0.5)) > 50 and np.sum(v < -0.5) > 50  # kinematic both ways
+    assert np.abs(diff).max() < 1e-9
+
+
+def test_corrected_dynamics_depart_from_f1tenth_gym():
+    ours, theirs, diff = replay_mixed_commands(dynamics="corrected")
+    assert np.abs(ours[:, 2]).max() <= 0.4189  # clamped at the servo limit
+    assert np.hypot(diff[-1, 0], diff[-1, 1]) > 0.1  # metres apart after 12 s
+    # identical until the steering first reaches its limit, 1.5 s + 0.1 s into the sequence
+    first = np.argmax(np.abs(diff).max(axis=1) > 1e-9)
+    assert 75 < first < 90
 
 
 def test_saturating_tyres_match_linear_at_small_slip_and_bound_the_force():
