@@ -79,15 +79,19 @@ def constrain(delta: float, v: float, sv: float, accel: float, p: VehicleParams 
 
 def derivatives(s, sv: float, accel: float, mu: float, saturating: bool,
                 corrected: bool = False, p: VehicleParams = P):
-    """Single-track model, state s = (x, y, delta, v, yaw, yaw_rate, beta), inputs already
-    constrained. Linear tyres F_y = mu * C * F_z * alpha (F1TENTH-Gym, algebraically the same
-    as its closed form) or saturating F_y = mu * F_z * tanh(C * alpha). Kinematic whenever
+    """Single-track model, state s = (x, y, delta, v, yaw, yaw_rate, beta). As F1TENTH-Gym's
+    dynamics function, it applies the input constraints with this state first (``corrected``:
+    the caller has constrained the inputs once per step). Linear tyres
+    F_y = mu * C * F_z * alpha (F1TENTH-Gym, algebraically the same as its closed form) or
+    saturating F_y = mu * F_z * tanh(C * alpha). Kinematic whenever
     v < 0.5 (signed switch, as the gym's gymnasium branch: reversing stays kinematic, where the
     dynamic form is unstable). The kinematic branch is the gym's centre-of-gravity model, whose
     yaw rate and slip angle states are integrated (yaw' = v cos(beta_k) tan(delta) / L with
     beta_k = atan(lr tan(delta) / L), beta' = d beta_k / dt, yaw rate' from the state's beta);
     ``corrected``: yaw' = v tan(delta) / L, beta' = 0 (the caller resets yaw rate and beta)."""
     x, y, delta, v, yaw, r, beta = s
+    if not corrected:
+        sv, accel = constrain(delta, v, sv, accel, p)
     lwb = p.lf + p.lr
     if v < 0.5:
         tan_d = math.tan(delta)
@@ -117,28 +121,26 @@ def derivatives(s, sv: float, accel: float, mu: float, saturating: bool,
             (p.lf * fyf - p.lr * fyr) / p.I, (fyf + fyr) / (p.m * v) - r)
 
 
+def kinematic_slip(delta: float, p: VehicleParams = P) -> float:
+    """The kinematic model's slip angle at the centre of gravity, atan(lr / L tan(delta))."""
+    return math.atan(math.tan(delta) * p.lr / (p.lf + p.lr))
+
+
 def rk4(s, sv, accel, dt, mu, saturating, corrected=False):
     """One classic Runge-Kutta step with the inputs held (written out: this is the hot path).
     As in F1TENTH-Gym, sv and accel are the low-level controller's raw outputs and every stage
-    constrains them with its own state (so delta may pass the steering limit within a step and
-    stays there until the controller turns back); ``corrected``: they are constrained already
-    and the corrected kinematic branch is used."""
+    constrains them with its own state, so delta may pass the steering limit within a step
+    (``corrected``: constrained once by the caller, and the corrected kinematic branch)."""
+    f = derivatives
     h = 0.5 * dt
     x0, x1, x2, x3, x4, x5, x6 = s
-    if corrected:
-        def f(st):
-            return derivatives(st, sv, accel, mu, saturating, True)
-    else:
-        def f(st):
-            u1, u2 = constrain(st[2], st[3], sv, accel)
-            return derivatives(st, u1, u2, mu, saturating)
-    a = f(s)
+    a = f(s, sv, accel, mu, saturating, corrected)
     b = f((x0 + h * a[0], x1 + h * a[1], x2 + h * a[2], x3 + h * a[3], x4 + h * a[4],
-           x5 + h * a[5], x6 + h * a[6]))
+           x5 + h * a[5], x6 + h * a[6]), sv, accel, mu, saturating, corrected)
     c = f((x0 + h * b[0], x1 + h * b[1], x2 + h * b[2], x3 + h * b[3], x4 + h * b[4],
-           x5 + h * b[5], x6 + h * b[6]))
+           x5 + h * b[5], x6 + h * b[6]), sv, accel, mu, saturating, corrected)
     d = f((x0 + dt * c[0], x1 + dt * c[1], x2 + dt * c[2], x3 + dt * c[3], x4 + dt * c[4],
-           x5 + dt * c[5], x6 + dt * c[6]))
+           x5 + dt * c[5], x6 + dt * c[6]), sv, accel, mu, saturating, corrected)
     w = dt / 6.0
     return (x0 + w * (a[0] + 2 * b[0] + 2 * c[0] + d[0]), x1 + w * (a[1] + 2 * b[1] + 2 * c[1] + d[1]),
             x2 + w * (a[2] + 2 * b[2] + 2 * c[2] + d[2]), x3 + w * (a[3] + 2 * b[3] + 2 * c[3] + d[3]),
@@ -240,7 +242,7 @@ class SimCar:
                 break
             self._physics_step(0.0, self.state[2])
         x, y, delta, v, yaw, r, beta = self.state
-        self.state = (x, y, delta, 0.0, yaw, 0.0, 0.0)
+        self.state = (x, y, delta, 0.0, yaw, 0.0, kinematic_slip(delta))
 
     def resume(self) -> Reading:
         """A fresh reading after a pause (no time passes in the sim)."""
@@ -275,9 +277,7 @@ class SimCar:
             if not P.s_min <= new[2] <= P.s_max:  # the servo stops at its limit
                 new = new[:2] + (min(max(new[2], P.s_min), P.s_max),) + new[3:]
             if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
-                tan_d = math.tan(new[2])
-                beta = math.atan(tan_d * P.lr / (P.lf + P.lr))
-                new = new[:5] + (new[3] * tan_d / (P.lf + P.lr), beta)
+                new = new[:5] + (new[3] * math.tan(new[2]) / (P.lf + P.lr), kinematic_slip(new[2]))
         R, Rin = self.cfg.wall_radius, self.cfg.inner_radius
         self.contact = footprint_hits_wall(new[0], new[1], new[4], R, Rin)
         if self.contact:
@@ -291,7 +291,10 @@ class SimCar:
                 else:
                     lo = mid
             x, y, _, _, yaw = [a + lo * (b - a) for a, b in zip(s[:5], new[:5])]
-            new = (x, y, new[2], 0.0, yaw, 0.0, 0.0)
+            # at rest in the kinematic model's own state: with the slip angle left at 0 the
+            # gym's integrated beta would lag atan(lr/L tan(delta)) by its value at the contact
+            # and the car would leave the kinematic regime with a slip angle it never had
+            new = (x, y, new[2], 0.0, yaw, 0.0, kinematic_slip(new[2]))
         self.state = new
 
     def _sense(self, ax: float, ay: float) -> Reading:

@@ -274,9 +274,11 @@ def test_base_policy_interface_takes_a_reading():
 # warm start standing still at full left lock. With 0.05 s reset-mode steps no sampled plan
 # leaves the collision within the horizon, so the standing-still plan won every solve (see
 # MPPIConfig.reset_dt_far).
-# (x, y, steering, speed, yaw, yaw rate, slip) of envs.sim.SimCar.
+# (x, y, steering, speed, yaw, yaw rate, slip) of envs.sim.SimCar; a car stopped by a contact
+# holds the kinematic slip angle of its steering.
 PARKED_BESIDE_THE_WALL = (0.36645397951014247, 1.2376475004231469, 0.4189, 0.0,
-                          math.remainder(90.71414645700267, 2 * math.pi), 0.0, 0.0)
+                          math.remainder(90.71414645700267, 2 * math.pi), 0.0,
+                          math.atan(math.tan(0.4189) * 0.17145 / 0.3302))
 
 
 @pytest.mark.parametrize("seed", [0, 1])

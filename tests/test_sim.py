@@ -34,7 +34,8 @@ def test_kinematic_regime_matches_hand_computed_rates():
     c = 0.17145 / 0.3302
     beta_rate = c * 0.5 / (math.cos(0.2) ** 2 * (1 + (c * math.tan(0.2)) ** 2))
     assert d[6] == pytest.approx(beta_rate)
-    # yaw rate' = (a cos(beta) tan(delta) - v sin(beta) tan(delta) beta' + v cos(beta) sv / cos^2) / L
+    # yaw rate' = (a cos(beta) tan(delta) - v sin(beta) tan(delta) beta'
+    #              + v cos(beta) sv / cos^2(delta)) / L
     assert d[5] == pytest.approx((1.0 * math.cos(0.05) * math.tan(0.2)
                                   - 0.3 * math.sin(0.05) * math.tan(0.2) * beta_rate
                                   + 0.3 * math.cos(0.05) * 0.5 / math.cos(0.2) ** 2) / 0.3302)
