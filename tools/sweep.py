@@ -1,13 +1,17 @@
-"""Run the paper's simulation study: methods x seeds as parallel subprocesses, resumable.
+"""Run the paper's simulation study: methods x seeds, on this machine or on a Slurm cluster.
 
     python tools/sweep.py --out runs/sweep_sim --seeds 1 2 3 --workers 2
     python tools/sweep.py --out runs/sweep_gap --gap --seeds 1 2
-    python tools/sweep.py --out runs/sweep_sim --print-commands     # for a cluster scheduler
+    python tools/sweep.py --launcher slurm --partition gpu --seeds 1 2 3 4 5 --dry-run
+    python tools/sweep.py --out runs/sweep_sim --print-commands     # for a scheduler of your own
 
 Every run gets its own folder OUT/{method}__s{seed} (the script runs there, so its TensorBoard
-folder is OUT/{method}__s{seed}/runs/{run_name}); stdout/stderr go to log.txt and a finished run
-writes done.json (command, seconds, return code). A run with done.json, or whose checkpoint /
-paths already reach the budget, is not redone; an interrupted learner continues with --resume.
+folder is OUT/{method}__s{seed}/runs/{run_name}); stdout/stderr go to log.txt after the command
+line, and a finished run writes done.json (command, seconds, return code). A run with done.json,
+or whose checkpoint / paths already reach the budget, is not redone; an interrupted learner
+continues with --resume. Both launchers share that decision (status, run_one): --launcher local
+runs it in a process pool here, --launcher slurm submits one submitit job per run that calls the
+same run_one on a node (and again after a preemption or timeout: submitit requeues the job).
 """
 from __future__ import annotations
 
@@ -17,10 +21,13 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+
+import submitit
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,6 +46,11 @@ METHODS = {
 GAP_ARGS = ["--env.obs-delay", "1", "--env.action-delay", "1", "--env.lidar-noise", "0.03",
             "--env.imu-noise", "0.05", "--env.tyre-model", "saturating"]
 DONE = "done.json"
+# what one Slurm job of a method asks for (a -residual variant asks what its base method does):
+# MPPI is single-threaded numpy; PPO and SAC are small MLPs next to a single-threaded sim;
+# TD-MPC2 plans with a 5M-parameter world model every step, which wants a GPU
+RESOURCES = {"mppi": {"cpus": 1, "gpus": 0}, "ppo": {"cpus": 2, "gpus": 0},
+             "sac": {"cpus": 2, "gpus": 0}, "tdmpc2": {"cpus": 4, "gpus": 1}}
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -50,7 +62,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     p.add_argument("--total-episodes", type=int, default=200, help="episodes per run")
     p.add_argument("--workers", type=int, default=2, help="runs in parallel")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per run (--threads)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads per run (--threads); on Slurm a learner gets its job's CPUs")
     p.add_argument("--gap", action="store_true", help="add the sim-to-real gap settings: "
                    + " ".join(GAP_ARGS))
     p.add_argument("--args", default="", help="extra flags for every run, one string")
@@ -65,6 +78,42 @@ def parse(argv=None) -> argparse.Namespace:
                         "eval yet with --eval-checkpoint for this many episodes (Fig. 5)")
     p.add_argument("--print-commands", action="store_true",
                    help="print one shell line per run not yet finished, and exit")
+    p.add_argument("--launcher", choices=("local", "slurm"), default="local",
+                   help="local: a process pool here (--workers); slurm: one job per run through "
+                        "submitit")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the runs not yet finished with their command and resources, and exit")
+    s = p.add_argument_group("slurm (--launcher slurm)")
+    s.add_argument("--partition", default=None, help="Slurm partition (default: the cluster's)")
+    s.add_argument("--account", default=None, help="Slurm account to charge")
+    s.add_argument("--qos", default=None, help="Slurm quality of service")
+    s.add_argument("--time", type=int, default=240, metavar="MIN",
+                   help="time limit per job in minutes; a job that hits it saves, is requeued "
+                        "and resumes (up to --max-timeouts times)")
+    s.add_argument("--cpus", type=int, default=None,
+                   help="CPUs per job for every method (default per method: "
+                        + ", ".join(f"{m} {r['cpus']}" for m, r in RESOURCES.items())
+                        + "); the learners get as many torch --threads")
+    s.add_argument("--gpus", type=int, default=None,
+                   help="GPUs per job for every method (default: 1 for tdmpc2, 0 otherwise); "
+                        "a learner with a GPU runs with --cuda")
+    s.add_argument("--mem-gb", type=float, default=None, help="memory per job (default: the "
+                   "cluster's)")
+    s.add_argument("--resources", action="append", default=[], metavar="METHOD=KEY:V,...",
+                   help="one method's own resources, keys cpus, gpus, time (min), mem (GB), e.g. "
+                        "--resources tdmpc2=gpus:1,cpus:8,time:720 (repeatable; a base name "
+                        "applies to its -residual variant too)")
+    s.add_argument("--array-parallelism", type=int, default=32, metavar="N",
+                   help="at most N jobs of one method run at a time (each method is one job "
+                        "array)")
+    s.add_argument("--max-timeouts", type=int, default=5,
+                   help="requeues after hitting --time before a job gives up (preemptions do not "
+                        "count)")
+    s.add_argument("--wait", action="store_true",
+                   help="stay until every job has ended and report each, as --launcher local does")
+    s.add_argument("--cluster", choices=("slurm", "local"), default="slurm",
+                   help="submitit's executor: slurm, or local to run the same jobs as processes "
+                        "on this machine (to try the Slurm path without a cluster; implies --wait)")
     a = p.parse_args(argv)
     bad = [m for m in a.methods if m not in METHODS]
     if bad:
@@ -87,10 +136,35 @@ def parse(argv=None) -> argparse.Namespace:
                     f"{', '.join(METHODS)}")
         budget[m] = int(n)
     a.budget = budget
+    resources = {}
+    for e in a.resources:
+        m, sep, spec = e.partition("=")
+        pairs = [(k, _resource(k, v)) for k, _, v in (kv.partition(":") for kv in spec.split(","))]
+        if not sep or m.removesuffix("-residual") not in METHODS or any(v is None for _, v in pairs):
+            p.error(f"--resources {e!r}: expected METHOD=KEY:VALUE,... with KEY cpus or time "
+                    f"(>= 1), gpus (>= 0) or mem (GB, > 0), and METHOD one of {', '.join(METHODS)}")
+        resources.setdefault(m, {}).update(pairs)
+    a.resources = resources
+    if (a.time < 1 or a.array_parallelism < 1 or (a.cpus is not None and a.cpus < 1)
+            or (a.gpus or 0) < 0 or (a.mem_gb is not None and a.mem_gb <= 0) or a.max_timeouts < 0):
+        p.error("--time, --array-parallelism and --cpus must be >= 1, --mem-gb > 0, --gpus and "
+                "--max-timeouts >= 0")
+    if a.cluster == "local":
+        a.wait = True  # the jobs are children of this process's submitit controllers
     if a.out is None:
         a.out = os.path.join("runs", "sweep_gap" if a.gap else "sweep_sim")
     a.out = os.path.abspath(a.out)
     return a
+
+
+def _resource(key: str, value: str) -> int | float | None:
+    """One --resources value, or None where it is not one."""
+    try:
+        v = float(value) if key == "mem" else int(value)
+    except ValueError:
+        return None
+    ok = {"cpus": v >= 1, "time": v >= 1, "gpus": v >= 0, "mem": v > 0}.get(key, False)
+    return v if ok else None
 
 
 def run_key(method: str, seed: int) -> str:
@@ -101,12 +175,30 @@ def episodes_of(a: argparse.Namespace, method: str) -> int:
     return a.budget.get(method, a.budget.get(method.removesuffix("-residual"), a.total_episodes))
 
 
+def resources_of(a: argparse.Namespace, method: str) -> dict:
+    """One Slurm job's cpus, gpus, time (min) and mem (GB or None): the method's defaults, then
+    --cpus/--gpus/--time/--mem-gb, then --resources of its base name, then of the method."""
+    base = method.removesuffix("-residual")
+    r = dict(RESOURCES[base], time=a.time, mem=a.mem_gb)
+    r.update({k: v for k, v in (("cpus", a.cpus), ("gpus", a.gpus)) if v is not None})
+    r.update(a.resources.get(base, {}))
+    r.update(a.resources.get(method, {}) if method != base else {})
+    return r
+
+
+def threads_of(a: argparse.Namespace, method: str) -> int:
+    """torch threads of a run: --threads here, the job's CPUs on Slurm."""
+    return resources_of(a, method)["cpus"] if a.launcher == "slurm" else a.threads
+
+
 def command(a: argparse.Namespace, method: str, seed: int) -> list[str]:
     script, own = METHODS[method]
     cmd = [sys.executable, os.path.join(REPO, script), "--seed", str(seed),
            "--exp-name", method, "--total-episodes", str(episodes_of(a, method))]
     if script != "mppi.py":  # the baseline has no torch model
-        cmd += ["--threads", str(a.threads)]
+        cmd += ["--threads", str(threads_of(a, method))]
+        if a.launcher == "slurm" and resources_of(a, method)["gpus"] > 0:
+            cmd += ["--cuda"]
     cmd += own + (GAP_ARGS if a.gap else []) + shlex.split(a.args)
     base = method.removesuffix("-residual")
     cmd += a.extra.get(base, []) if base != method else []
@@ -140,32 +232,45 @@ def status(a: argparse.Namespace, method: str, seed: int) -> tuple[str, str | No
     return ("resume", ckpt) if ckpt else ("new", None)
 
 
-def run_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
-    folder = os.path.join(a.out, run_key(method, seed))
+def planned(a: argparse.Namespace, method: str, seed: int) -> tuple[str, list[str] | None]:
+    """What a sweep does with one run: ('done', None), or 'new' / 'resume' and its command."""
     state, ckpt = status(a, method, seed)
+    if state == "done":
+        return state, None
+    return state, command(a, method, seed) + (["--resume", ckpt] if ckpt else [])
+
+
+def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
+            on_start=None, preexec_fn=None) -> tuple[str, int, float]:
+    """Run, resume or skip one run in its folder. Both launchers call this (Slurm's inside the
+    job, so a requeued job decides afresh); on_start gets the script's Popen."""
+    folder = os.path.join(a.out, run_key(method, seed))
+    state, cmd = planned(a, method, seed)
     if state == "done":
         if not os.path.isfile(os.path.join(folder, DONE)):  # finished but not marked
             with open(os.path.join(folder, DONE), "w") as f:
                 json.dump({"command": None, "seconds": None, "rc": 0}, f)
         return run_key(method, seed), 0, 0.0
-    cmd = command(a, method, seed)
-    if state == "resume":
-        cmd += ["--resume", ckpt]
-    elif os.path.isdir(os.path.join(folder, "runs")):  # a partial run with no checkpoint
+    if state == "new" and os.path.isdir(os.path.join(folder, "runs")):  # partial, no checkpoint
         shutil.rmtree(os.path.join(folder, "runs"))
     os.makedirs(folder, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               OMP_NUM_THREADS=str(max(a.threads, 1)))
-    t0 = time.time()
-    with open(os.path.join(folder, "log.txt"), "a") as log:
-        log.write(f"$ {shlex.join(cmd)}\n")
-        log.flush()
-        rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env)
-    # wall-clock over all the attempts of this run (an interrupted run resumes)
+               OMP_NUM_THREADS=str(max(threads_of(a, method), 1)))
     elapsed = os.path.join(folder, "elapsed.txt")
-    seconds = time.time() - t0 + (float(open(elapsed).read()) if os.path.isfile(elapsed) else 0)
-    with open(elapsed, "w") as f:
-        f.write(f"{seconds:.1f}")
+    t0 = time.time()
+    try:
+        with open(os.path.join(folder, "log.txt"), "a") as log:
+            log.write(f"{header}$ {shlex.join(cmd)}\n")
+            log.flush()
+            with subprocess.Popen(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                  preexec_fn=preexec_fn) as proc:
+                if on_start is not None:
+                    on_start(proc)
+                rc = proc.wait()
+    finally:  # also when a preempted job exits from here: wall-clock over all attempts
+        seconds = time.time() - t0 + (float(open(elapsed).read()) if os.path.isfile(elapsed) else 0)
+        with open(elapsed, "w") as f:
+            f.write(f"{seconds:.1f}")
     if rc == 0:
         with open(os.path.join(folder, DONE), "w") as f:
             json.dump({"command": shlex.join(cmd), "seconds": seconds, "rc": rc,
@@ -191,8 +296,132 @@ def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, f
     return run_key(method, seed) + " eval", rc, time.time() - t0
 
 
+# --------------------------------------------------------------- the Slurm launcher (submitit)
+STOP_GRACE_S = 60  # the script's time to save after SIGTERM (submitit warns 90 s before --time)
+
+
+def _ignore_preemption_signals() -> None:
+    """In the script's process before exec: Slurm sends its warning signal (USR2 for submitit)
+    to every process of the job, and by default it would kill the script mid-episode; stopping
+    the script is the job's to do (SIGTERM: it finishes the episode and saves)."""
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+
+
+def stop_script(pid: int, grace_s: float = STOP_GRACE_S) -> None:
+    """SIGTERM the script and wait until it has exited (SIGKILL after grace_s; its last
+    checkpoint is written atomically), without reaping it: the Popen.wait() that this signal
+    handler interrupted still owns the child."""
+    try:
+        os.kill(pid, signal.SIGTERM)
+        deadline = time.time() + grace_s
+        while os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+            if time.time() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                deadline = float("inf")
+            time.sleep(0.1)
+    except (ProcessLookupError, ChildProcessError):  # already gone
+        pass
+
+
+class SlurmRun(submitit.helpers.Checkpointable):
+    """One run as a submitit job: run_one on the node. On preemption or near --time submitit
+    calls checkpoint() in the job: it stops the script (which saves its checkpoint) and returns
+    the same call, which submitit requeues; the requeued run_one then resumes the checkpoint."""
+
+    def __init__(self) -> None:
+        self.pid = None  # the script's, while it runs
+
+    def __call__(self, a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
+        env = submitit.JobEnvironment()
+        header = (f"# submitit job {env.job_id} on {env.hostname} (pid {os.getpid()}), its log "
+                  f"{os.path.join(a.out, 'slurm', env.job_id)}_0_log.*\n")
+        key, rc, seconds = run_one(a, method, seed, header, on_start=self._started,
+                                   preexec_fn=_ignore_preemption_signals)
+        self.pid = None
+        if rc != 0:  # the job ends FAILED; a rerun of the sweep resumes what was saved
+            raise RuntimeError(f"{key}: the script exited with rc {rc}, see "
+                               f"{os.path.join(a.out, key, 'log.txt')}")
+        return key, rc, seconds
+
+    def _started(self, proc: subprocess.Popen) -> None:
+        self.pid = proc.pid
+
+    def checkpoint(self, a: argparse.Namespace, method: str, seed: int):
+        if self.pid is not None:
+            stop_script(self.pid)
+            self.pid = None
+        return super().checkpoint(a, method, seed)  # the same call, requeued by submitit
+
+
+def executor(a: argparse.Namespace, method: str) -> submitit.AutoExecutor:
+    """The submitit executor of one method's job array (its jobs' logs in OUT/slurm)."""
+    r = resources_of(a, method)
+    ex = submitit.AutoExecutor(folder=os.path.join(a.out, "slurm"), cluster=a.cluster,
+                               slurm_max_num_timeout=a.max_timeouts)
+    ex.update_parameters(name=f"{os.path.basename(a.out)}-{method}", timeout_min=r["time"],
+                         cpus_per_task=r["cpus"], gpus_per_node=r["gpus"] or None,
+                         mem_gb=r["mem"], slurm_partition=a.partition, slurm_account=a.account,
+                         slurm_qos=a.qos, slurm_array_parallelism=a.array_parallelism)
+    return ex
+
+
+def describe(a: argparse.Namespace, method: str) -> str:
+    """A job's resources, as --dry-run prints them."""
+    if a.launcher == "local":
+        return f"local, 1 of {a.workers} workers"
+    r = resources_of(a, method)
+    return ", ".join([f"cpus {r['cpus']}", f"gpus {r['gpus']}", f"{r['time']} min"]
+                     + ([f"mem {r['mem']:g} GB"] if r["mem"] is not None else [])
+                     + [f"{k} {v}" for k, v in (("partition", a.partition),
+                                                ("account", a.account), ("qos", a.qos)) if v])
+
+
+def launch_slurm(a: argparse.Namespace, pending: list[tuple[str, int]]) -> int:
+    keys, jobs = {}, []
+    for method in a.methods:  # one array per method: its resources, its throttle
+        runs = [(m, s) for m, s in pending if m == method]
+        if not runs:
+            continue
+        ex = executor(a, method)
+        try:
+            with ex.batch():
+                batch = [ex.submit(SlurmRun(), a, m, s) for m, s in runs]
+        except Exception as e:  # sbatch refused (bad partition, account, ...)
+            why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+            sys.exit(f"error: submitting the {method} jobs failed ({len(jobs)} jobs of other "
+                     f"methods were submitted): {why}")
+        for (m, s), job in zip(runs, batch):
+            keys[job.job_id] = run_key(m, s)
+            print(f"{run_key(m, s)}: job {job.job_id} [{describe(a, m)}]", flush=True)
+        jobs += batch
+    if not a.wait:
+        print(f"submitted {len(jobs)} jobs (squeue --me); each run logs to OUT/<run>/log.txt; "
+              "rerunning this command skips finished runs and resumes the others", flush=True)
+        return 0
+    failed = 0
+    t0 = time.time()
+    for job in submitit.helpers.as_completed(jobs, poll_frequency=1 if a.cluster == "local" else 60):
+        key = keys[job.job_id]
+        try:
+            _, _, sec = job.result()
+            print(f"{key}: ok in {sec / 60:.1f} min (sweep {(time.time() - t0) / 60:.1f} min)",
+                  flush=True)
+        except Exception as e:
+            failed += 1
+            why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+            print(f"{key}: FAILED ({why}); job log {job.paths.stderr}", flush=True)
+    return 1 if failed else 0
+
+
 def main(argv=None) -> int:
     a = parse(argv)
+    if a.launcher == "slurm" and a.eval:
+        sys.exit("error: --eval runs here, with --launcher local (a few episodes per run)")
+    if (a.launcher == "slurm" and a.cluster == "slurm" and not (a.dry_run or a.print_commands)
+            and shutil.which("sbatch") is None):
+        sys.exit("error: --launcher slurm: no sbatch on PATH, so no Slurm cluster to submit to "
+                 "(run it on the cluster's login node; --dry-run shows the jobs here)")
     jobs = [(m, s) for s in a.seeds for m in a.methods]
     if a.eval:
         jobs = [(m, s) for m, s in jobs if METHODS[m][0] != "mppi.py"
@@ -206,18 +435,26 @@ def main(argv=None) -> int:
         return 1 if any(rc for _, rc, _ in results) else 0
     if a.print_commands:
         for m, s in jobs:
-            state, ckpt = status(a, m, s)
+            state, cmd = planned(a, m, s)
             if state == "done":
                 continue
-            cmd = command(a, m, s) + (["--resume", ckpt] if ckpt else [])
             folder = os.path.join(a.out, run_key(m, s))
             print(f"mkdir -p {shlex.quote(folder)} && cd {shlex.quote(folder)} && "
                   f"PYTHONPATH={shlex.quote(REPO)} {shlex.join(cmd)} > log.txt 2>&1 && "
                   f"echo '{{\"rc\": 0}}' > {DONE}")
         return 0
     pending = [(m, s) for m, s in jobs if status(a, m, s)[0] != "done"]
+    where = (f"on {a.workers} workers" if a.launcher == "local" else
+             "as submitit jobs on this machine" if a.cluster == "local" else
+             f"as Slurm jobs (one array per method, at most {a.array_parallelism} running each)")
     print(f"sweep {a.out}: {len(jobs)} runs, {len(jobs) - len(pending)} already done, "
-          f"{len(pending)} to run on {a.workers} workers", flush=True)
+          f"{len(pending)} to run {where}", flush=True)
+    if a.dry_run:
+        for m, s in pending:
+            print(f"{run_key(m, s)} [{describe(a, m)}] {shlex.join(planned(a, m, s)[1])}")
+        return 0
+    if a.launcher == "slurm":
+        return launch_slurm(a, pending)
     failed = 0
     t0 = time.time()
     with ThreadPoolExecutor(a.workers) as pool:
