@@ -1,9 +1,12 @@
-"""tools/sweep.py and tools/plot.py on tiny real runs, and --capture-video."""
+"""tools/sweep.py (both launchers) and tools/plot.py on tiny real runs, and --capture-video."""
 import glob
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -12,8 +15,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = "--env.max-episode-steps 12"
 
 
-def run(args, cwd, timeout=120):
-    env = dict(os.environ, PYTHONPATH=REPO)
+def run(args, cwd, timeout=120, **env):
+    env = dict(os.environ, PYTHONPATH=REPO, **env)
     return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=timeout)
 
@@ -123,3 +126,101 @@ def test_capture_video_writes_mp4(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     mp4 = glob.glob(f"{tmp_path}/runs/*/videos/*.mp4")
     assert mp4 and os.path.getsize(mp4[0]) > 1000
+
+
+# ------------------------------------------- --launcher slurm, through submitit's local executor
+# (--cluster local: the same submitit jobs, checkpoint and requeue as on Slurm, as processes here)
+def slurm_args(out, *methods, episodes=2):
+    return [f"{REPO}/tools/sweep.py", "--out", str(out), "--launcher", "slurm", "--cluster", "local",
+            "--methods", *methods, "--seeds", "1", "--total-episodes", str(episodes), "--cpus", "1",
+            "--args", TINY]
+
+
+def test_slurm_sweep_completes_then_skips_finished_runs(tmp_path):
+    out = tmp_path / "sweep_sim"
+    r = run(slurm_args(out, "mppi", "sac"), cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "2 to run as submitit jobs" in r.stdout
+    for key in ("mppi__s1", "sac__s1"):
+        assert f"{key}: ok" in r.stdout
+        assert json.load(open(out / key / "done.json"))["rc"] == 0
+        assert len(glob.glob(f"{out}/{key}/runs/*/paths/episode_*.npy")) == 2
+        # the job's id and log, then the command line, then the script's own output
+        log = open(out / key / "log.txt").read()
+        job_log = re.match(r"# submitit job \S+ on \S+ \(pid \d+\), its log (\S+)_0_log", log)
+        assert job_log and os.path.isfile(job_log.group(1) + "_0_log.err")
+        assert log.count("\n$ ") == 1 and f"--exp-name {key[:-4]} " in log
+        assert "--threads 1" in log or key == "mppi__s1"  # a learner's threads: the job's CPUs
+    assert ckpt_episode(out / "sac__s1")[0] == 2
+    # finished runs are not resubmitted
+    job_files = sorted(os.listdir(out / "slurm"))
+    r = run(slurm_args(out, "mppi", "sac"), cwd=tmp_path)
+    assert r.returncode == 0 and "2 already done, 0 to run" in r.stdout, r.stdout + r.stderr
+    assert sorted(os.listdir(out / "slurm")) == job_files
+    assert open(out / "sac__s1" / "log.txt").read().count("\n$ ") == 1
+    # the figures and table read these runs as they read local ones
+    r = run([f"{REPO}/tools/plot.py", str(out), "--out", str(tmp_path / "figs"), "--smooth", "1"],
+            cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    table = (tmp_path / "figs" / "sweep_sim_table.md").read_text()
+    assert any(l.startswith("| sac | 1 | 2 |") for l in table.splitlines()), table
+    assert any(l.startswith("| mppi | 1 | 2 |") for l in table.splitlines()), table
+
+
+def test_slurm_preempted_job_is_requeued_and_resumes(tmp_path):
+    out = tmp_path / "sweep_sim"
+    sweep = subprocess.Popen([sys.executable, *slurm_args(out, "sac", episodes=20)], cwd=tmp_path,
+                             env=dict(os.environ, PYTHONPATH=REPO), stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 60
+        while not glob.glob(f"{out}/sac__s1/runs/*/checkpoint.pt"):  # after its first episode
+            assert time.time() < deadline and sweep.poll() is None, "no checkpoint"
+            time.sleep(0.05)
+        job = int(re.search(r"\(pid (\d+)\)", open(out / "sac__s1" / "log.txt").read()).group(1))
+        script = [int(p) for p in open(f"/proc/{job}/task/{job}/children").read().split()]
+        # what Slurm does before a preemption or the time limit: the warning signal to every
+        # process of the job (the script must survive it; the job stops it, it saves)
+        for pid in [job] + script:
+            os.kill(pid, signal.SIGUSR2)
+        stdout, _ = sweep.communicate(timeout=120)
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+    assert sweep.returncode == 0 and "sac__s1: ok" in stdout, stdout
+    log = open(out / "sac__s1" / "log.txt").read()
+    first, second = log.split("\n$ ")[1:]  # two attempts of the same job
+    k = int(re.search(r"interrupted \(SIGTERM\) at episode (\d+)", first).group(1))
+    assert 1 <= k < 20 and "--resume" not in first.splitlines()[0]
+    ep, path = ckpt_episode(out / "sac__s1")
+    assert f"--resume {path}" in second.splitlines()[0]
+    # the requeued attempt continues after episode k, it does not start over
+    episodes = [int(e) for e in re.findall(r"^episode (\d+)/20", second, re.M)]
+    assert episodes == list(range(k + 1, 21)) and ep == 20
+    assert "preempted" in open(glob.glob(f"{out}/slurm/*_0_log.err")[0]).read()
+    assert json.load(open(out / "sac__s1" / "done.json"))["rc"] == 0
+
+
+def test_slurm_dry_run_resources_and_no_slurm(tmp_path):
+    out = tmp_path / "sweep_sim"
+    r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--launcher", "slurm", "--seeds", "1", "2",
+             "--partition", "gpu", "--account", "lab", "--qos", "high", "--time", "90",
+             "--resources", "sac=cpus:3", "--dry-run"], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    jobs = {l.split()[0]: l for l in r.stdout.splitlines()[1:]}
+    assert len(jobs) == 14 and not out.exists()  # printing submits and creates nothing
+    assert all("90 min" in l and "partition gpu, account lab, qos high" in l for l in jobs.values())
+    for key in ("tdmpc2__s1", "tdmpc2-residual__s2"):
+        assert "[cpus 4, gpus 1," in jobs[key] and "--threads 4 --cuda" in jobs[key]
+    for key in ("sac__s1", "sac-residual__s1"):  # a base name's resources apply to -residual
+        assert "[cpus 3, gpus 0," in jobs[key] and (jobs[key] + " ").count("--threads 3 ") == 1
+    assert "[cpus 1, gpus 0," in jobs["mppi__s2"] and "--cuda" not in jobs["ppo__s1"]
+    # no Slurm here: one clear line, nothing created
+    r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--launcher", "slurm"], cwd=tmp_path,
+            PATH=str(tmp_path))
+    assert r.returncode != 0 and not out.exists()
+    assert r.stderr.startswith("error:") and "sbatch" in r.stderr and len(r.stderr.splitlines()) == 1
+    r = run([f"{REPO}/tools/sweep.py", "--launcher", "slurm", "--resources", "tdmpc2=gpu:1"],
+            cwd=tmp_path)
+    assert r.returncode != 0 and "--resources 'tdmpc2=gpu:1'" in r.stderr
+    assert "Traceback" not in r.stderr
