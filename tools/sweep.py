@@ -418,10 +418,11 @@ def main(argv=None) -> int:
     a = parse(argv)
     if a.launcher == "slurm" and a.eval:
         sys.exit("error: --eval runs here, with --launcher local (a few episodes per run)")
-    if (a.launcher == "slurm" and a.cluster == "slurm" and not (a.dry_run or a.print_commands)
-            and shutil.which("sbatch") is None):
-        sys.exit("error: --launcher slurm: no sbatch on PATH, so no Slurm cluster to submit to "
-                 "(run it on the cluster's login node; --dry-run shows the jobs here)")
+    missing = [c for c in ("sbatch", "srun") if shutil.which(c) is None]  # submitit needs both
+    if a.launcher == "slurm" and a.cluster == "slurm" and not (a.dry_run or a.print_commands) \
+            and missing:
+        sys.exit(f"error: --launcher slurm: no {' or '.join(missing)} on PATH, so no Slurm cluster "
+                 "to submit to (run it on the cluster's login node; --dry-run shows the jobs here)")
     jobs = [(m, s) for s in a.seeds for m in a.methods]
     if a.eval:
         jobs = [(m, s) for m, s in jobs if METHODS[m][0] != "mppi.py"
