@@ -254,6 +254,19 @@ def test_wall_contact_stops_the_car_and_it_can_drive_away():
     assert np.hypot(steps[:, 0], steps[:, 1]).max() < 3.0 * 0.02 + 1e-6  # nothing teleports
 
 
+def test_a_car_stopped_by_the_wall_holds_the_kinematic_slip_of_its_steering():
+    car = SimCar(quiet())
+    car.start(0)
+    for _ in range(200):  # turning at 3 m/s, it circles wider than the arena and hits the wall
+        car.step(3.0, 0.2)
+        if car.info()["contact"]:
+            break
+    assert car.info()["contact"]
+    _, _, delta, v, _, r, beta = car.state
+    assert v == 0.0 and r == 0.0 and abs(delta) > 0.1
+    assert beta == pytest.approx(math.atan(math.tan(delta) * P.lr / L), rel=1e-12)
+
+
 def test_imu_and_wheel_speed_readings():
     car = SimCar(quiet(wall_radius=50.0))
     car.start(0)
