@@ -91,3 +91,19 @@ def test_bad_override_is_one_clear_line(capsys):
         calibrate.parse(["--mppi", "w_clear=abc"])
     assert "is not a float" in capsys.readouterr().err
     assert calibrate.parse(["--mppi", "contact_rule=false"]).mppi == {"contact_rule": False}
+
+
+def test_ablation_table_shows_each_switch_against_its_reference(tmp_path):
+    def write(sub, records):
+        os.makedirs(tmp_path / sub / "cells")
+        with open(tmp_path / sub / "cells" / "c.json", "w") as f:
+            json.dump(cell(1, records), f)
+    write("reset__all_on", [rec(100.0, 50, 2.0, True, 40), rec(100.0, 50, 2.0, True, 60)])
+    write("reset__reset_face_0", [rec(100.0, 50, 2.0, True, 90), rec(100.0, 50, 2.0, True, 1000,
+                                                                     True)])
+    table = calibrate.ablation_table(str(tmp_path)).splitlines()
+    assert table[2].startswith("| nothing (reference) | plain linear | 1 x 2 |")
+    assert "| 50 / 59 / 60 | 0 |" in table[2]
+    # median 545 is +495 on the reference's 50; the capped reset is counted
+    assert table[3].startswith("| reset_face_0 |") and "545 (+495)" in table[3]
+    assert table[3].endswith("/ 1000 | 1 |")

@@ -3,7 +3,8 @@
     python tools/calibrate.py --out runs/calibration                     # the full grid
     python tools/calibrate.py --out runs/calibration --radii 3.0 --setting gap
     python tools/calibrate.py --out runs/calibration --report            # table + figure only
-    python tools/calibrate.py --out runs/ablation --radii 3.0 --mppi w_clear=0   # an addition off
+    python tools/calibrate.py --out runs/ablation/cost__w_clear_0 --radii 3.0 --mppi w_clear=0
+    python tools/calibrate.py --ablation-table runs/ablation    # one row per switched-off addition
 
 Each cell (setting, radius, tyre model, seed) drives ``python mppi.py``'s baseline (the same
 planner and episode loop, mppi.baseline_planner / mppi.drive_episode) for --episodes episodes and
@@ -361,7 +362,48 @@ def report(out: str) -> str:
     return text
 
 
+def ablation_table(folder: str) -> str:
+    """One row per (sub-folder, setting/tyre) of an ablation folder, each sub-folder one
+    calibration with an addition switched off (``NAME__FIELD_VALUE``, ``NAME__all_on`` the
+    reference), with the change against its reference in brackets."""
+    rows, ref = [], {}
+    for sub in sorted(os.listdir(folder)):
+        for r in summarise(load_cells(os.path.join(folder, sub))):
+            group, _, what = sub.partition("__")
+            r["group"], r["what"] = group, what
+            rows.append(r)
+            if what == "all_on":
+                ref[(group, r["setting"], r["tyre"], r["radius"])] = r
+    head = ("| switched off | setting | seeds x episodes | collision share | mean return "
+            "| mean speed (m/s) | reset steps median / p95 / max | capped resets |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in sorted(rows, key=lambda r: (r["group"], r["what"] != "all_on", r["what"],
+                                         r["setting"], r["tyre"])):
+        base = ref.get((r["group"], r["setting"], r["tyre"], r["radius"]))
+
+        def d(key, fmt):
+            if base is None or r is base:
+                return format(r[key], fmt)
+            return f"{format(r[key], fmt)} ({r[key] - base[key]:+{fmt}})"
+        lines.append(
+            f"| {r['what'] if r['what'] != 'all_on' else 'nothing (reference)'} "
+            f"| {r['setting']} {r['tyre']} | {len(r['seeds'])} x "
+            f"{r['episodes'] // max(len(r['seeds']), 1)} | {d('collision_share', '.0%')} "
+            f"| {d('mean_return', '.0f')} | {d('mean_speed', '.2f')} "
+            f"| {d('reset_median', '.0f')} / {d('reset_p95', '.0f')} / "
+            f"{int(r['resets'].max()) if len(r['resets']) else 0} | {r['reset_capped']} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
+    if argv is None and sys.argv[1:2] == ["--ablation-table"]:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--ablation-table":  # python tools/calibrate.py --ablation-table DIR
+        text = ablation_table(argv[1])
+        with open(os.path.join(argv[1], "ablation.md"), "w") as f:
+            f.write(text + "\n")
+        print(text)
+        return 0
     a = parse(argv)
     os.makedirs(os.path.join(a.out, "cells"), exist_ok=True)
     if not a.report:
