@@ -17,27 +17,15 @@ from __future__ import annotations
 
 import warnings
 from collections import deque
-from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import gymnasium as gym
 import numpy as np
 
+from hardware.types import Reading  # re-exported: envs.mdp.Reading, envs.Reading
 from mppi import SCAN_ANGLES
 
 from .config import EnvConfig
-
-
-@dataclass
-class Reading:
-    """What the car senses at one control tick, in the real car's units."""
-    speed: float      # wheel speed, m/s (negative when reversing)
-    steering: float   # steering angle, rad (left positive)
-    yaw_rate: float   # IMU, rad/s (counter-clockwise positive)
-    accel_x: float    # IMU longitudinal acceleration, m/s^2
-    accel_y: float    # IMU lateral acceleration, m/s^2 (left positive)
-    scan: np.ndarray  # (1081,) ranges, m, beam i at (i - 540) * 0.25 deg; NaN = no return
-    stamp: float      # s
 
 
 class Car(Protocol):

@@ -3,9 +3,13 @@
     vesc.py    VESC byte codec (pure functions) + serial transport (pyserial, timeouts)
     hokuyo.py  SCIP 2.0 byte codec (pure functions) + TCP client for the UST-20LX
     car.py     the real car: 20 ms control loop, watchdog thread, clamps, stop on every exit
+    types.py   ``Reading``, the sensor reading both the real and the simulated car return
     emulate.py emulated VESC (pty) and UST-20LX (TCP) driven by the simulator's physics
 
-Only the exceptions live here, so that ``envs`` can name them without importing pyserial.
+The drivers sit below ``envs`` and never import it (a test checks). ``emulate.py`` is the one
+exception: a test rig beside the drivers that borrows the simulator (``envs.sim``) for its
+physics; no driver imports it. Only the exceptions live here, so that ``envs`` can name them
+without importing pyserial.
 """
 from __future__ import annotations
 

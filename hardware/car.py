@@ -25,9 +25,8 @@ import time
 
 import numpy as np
 
-from envs.mdp import Reading
-
 from . import CarFault, RealCarUnavailable, SensorFault, hokuyo, vesc
+from .types import Reading
 
 CONTROL_PERIOD = 0.02   # s, the paper's control period
 REQUEST_LEAD = 0.003    # s before the tick: request VESC values and IMU data

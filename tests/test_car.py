@@ -348,3 +348,14 @@ def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
         assert abs(emu.car.speed) < 0.06
     finally:
         emu.close()
+
+
+def test_the_drivers_do_not_import_the_env_layer():
+    # hardware/ sits below envs/: importing every driver must load no envs module
+    code = ("import sys, hardware.car, hardware.vesc, hardware.hokuyo, hardware.types; "
+            "print(sorted(m for m in sys.modules if m == 'envs' or m.startswith('envs.')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    assert envs.Reading is envs.mdp.Reading is __import__("hardware.types").types.Reading
