@@ -12,6 +12,8 @@ One control step, as ``step(a)`` runs it:
     I_{t+1} = indicator(scan_{t+1}); a_base_{t+1} = base_policy(reading_{t+1})
     r = w_v v_{t+1} - w_c |v_{t+1}| I_{t+1}                  (Eq. 2, on the state reached)
     terminated = I_{t+1}; truncated = 500 steps reached
+A reading marked ``held`` (the real car stopped itself: a paused process, the deadman released,
+a takeover) ends the episode as truncated, never as a collision: the action was not applied.
 """
 from __future__ import annotations
 
@@ -162,6 +164,8 @@ class ResetFreeEnv(gym.Env):
                         break
                     self._drive(self.base_action)
                     reset_steps += 1
+                    if self.reading.held:  # the car stopped itself: wait to drive, go on
+                        self._observe(self.car.resume())
                     clear = clear + 1 if self.restartable() else 0
         self.episode_steps = 0
         self.episode_path = []
@@ -191,12 +195,14 @@ class ResetFreeEnv(gym.Env):
         # Eq. (2) on the state reached: speed reward minus the collision penalty
         reward = self.cfg.w_v * v - self.cfg.w_c * abs(v) * float(self.collision)
         self.episode_steps += 1
-        terminated = self.collision
-        truncated = (not terminated) and self.episode_steps >= self.cfg.max_episode_steps
+        held = self.reading.held
+        terminated = self.collision and not held
+        truncated = bool(held) or (not terminated
+                                   and self.episode_steps >= self.cfg.max_episode_steps)
         info = {"collision": self.collision, "speed": v, "base_action": base.copy(),
                 "applied_action": np.asarray(applied, dtype=np.float64).copy(),
                 "override": override, "nonfinite_actions": self.nonfinite_actions,
-                "next_base_action": self.base_action.copy(), **self.car.info()}
+                "next_base_action": self.base_action.copy(), "held": held, **self.car.info()}
         if "pose" in info:
             self.episode_path.append(info["pose"])
         if terminated or truncated:

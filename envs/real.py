@@ -56,6 +56,9 @@ class RealCarConfig:
     """brake current, A, sent by every stop, the watchdog and while holding"""
     watchdog_periods: float = 1.5
     """the watchdog brakes once no fresh command came for this many 20 ms control periods"""
+    pause_periods: float = 5.0
+    """a gap of more than this many control periods in the loop's clock (a frozen or stalled
+    process) brakes the car, drops the command computed before it and ends the episode"""
     scan_timeout: float = 0.1
     """s: an older newest LiDAR scan stops the car (the UST-20LX scans every 25 ms)"""
     sensor_timeout: float = 0.1
@@ -114,6 +117,9 @@ class RealCarConfig:
         if self.watchdog_periods > 1.75:
             raise ValueError(f"--real-car.watchdog-periods must be <= 1.75 (so that the brake "
                              f"lands within 2 control periods), got {self.watchdog_periods}")
+        if not self.pause_periods >= 2:
+            raise ValueError(f"--real-car.pause-periods must be >= 2 (a tick may be skipped "
+                             f"on a busy machine), got {self.pause_periods}")
         if not 0 < self.lidar_port < 65536:
             raise ValueError(f"--real-car.lidar-port must be 1..65535, got {self.lidar_port}")
         if not self.port or not self.lidar_host:

@@ -10,6 +10,11 @@ the wheel speed, the IMU). Safety does not depend on the learner:
   while the learner updates between episodes (``hold``) that is what holds the car still;
 - a stale scan, stale or frozen IMU / VESC data, CRC failures or a lost device brake at once
   and raise a ``CarFault`` (a ``RealCarUnavailable``) at the next step;
+- a pause of the loop's monotonic clock longer than ``pause_periods`` (5) control periods (the
+  whole process stopped: SIGSTOP, swap, a debugger; its watchdog thread stopped with it) brakes,
+  drops the command computed before it (checked again right before and after the write), drains
+  the LiDAR stream to a live scan (scans are aged by the sensor's own timestamp, so the ones
+  queued meanwhile look old) and returns a reading marked ``held``: the episode ends there;
 - ``close`` brakes until the wheels stop; it runs on a normal end, on an exception (the
   scripts close the env in ``finally``), at interpreter exit (atexit) and on SIGTERM, whose
   handler raises ``Terminated`` (a KeyboardInterrupt, so the scripts' Ctrl-C path saves and
@@ -22,6 +27,7 @@ import math
 import signal
 import threading
 import time
+import warnings
 
 import numpy as np
 
@@ -31,6 +37,7 @@ from .types import Reading
 CONTROL_PERIOD = 0.02   # s, the paper's control period
 REQUEST_LEAD = 0.003    # s before the tick: request VESC values and IMU data
 REPLY_GRACE = 0.004     # s after the tick: wait at most this long for late replies
+LIVE_SCAN_AGE = 0.05    # s: a scan this young is live (the UST-20LX scans every 25 ms)
 G = 9.81
 SENSORS = (vesc.GET_VALUES, vesc.GET_IMU_DATA)
 
@@ -51,6 +58,8 @@ class RealCar:
         self._cmd_lock = threading.RLock()
         self._last_cmd = -math.inf     # time.monotonic() of the last drive command
         self._holding = True
+        self._hold_reason = ""         # why the next step must end the episode ("" = drive on)
+        self._pause_limit = cfg.pause_periods * period
         self._wake = threading.Event()
         self._stop_watchdog = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -62,6 +71,7 @@ class RealCar:
         self._prev_speed = 0.0
         # loop statistics
         self.ticks = self.overruns = self.watchdog_trips = self.nonfinite_commands = 0
+        self.pauses = 0
         self._jitter_sum = self._jitter_max = 0.0
         self._scan_age = math.nan
 
@@ -128,15 +138,25 @@ class RealCar:
         return self._fresh_reading()
 
     def step(self, speed: float, steering: float) -> Reading:
-        """Send the (clamped) command now, return the reading at the next 20 ms tick."""
+        """Send the (clamped) command now, return the reading at the next 20 ms tick. After a
+        pause of the loop the command is dropped instead, and the (fresh) reading is marked
+        ``held``: the episode ends."""
         self._raise_fault()
-        cmd = self._clamp(speed, steering)
-        if cmd is None:  # NaN/inf never reaches the motor: brake for this period
-            self.nonfinite_commands += 1
-            self._hold_now()
-        else:
-            self._drive(*cmd)
-        return self._next_tick()
+        gap = time.monotonic() - self._tick
+        if gap > self._pause_limit:  # stopped between steps: the command is stale
+            self._pause(gap)
+        if not self._hold_reason:
+            cmd = self._clamp(speed, steering)
+            if cmd is None:  # NaN/inf never reaches the motor: brake for this period
+                self.nonfinite_commands += 1
+                self._hold_now()
+            else:
+                self._drive(*cmd)
+        if not self._hold_reason:
+            reading = self._next_tick()
+            if reading is not None:
+                return reading
+        return self._held_reading()
 
     def hold(self) -> None:
         """Episode over: brake and keep braking (the watchdog) while the learner updates."""
@@ -144,6 +164,7 @@ class RealCar:
 
     def resume(self) -> Reading:
         self._raise_fault()
+        self._hold_reason = ""  # the episode it ended is over
         return self._fresh_reading()
 
     def close(self) -> None:
@@ -172,6 +193,7 @@ class RealCar:
         return {"loop_jitter_ms": 1e3 * self._jitter_sum / n,
                 "loop_jitter_max_ms": 1e3 * self._jitter_max, "loop_overruns": self.overruns,
                 "watchdog_trips": self.watchdog_trips, "scan_age_ms": 1e3 * self._scan_age,
+                "pauses": self.pauses,
                 "vesc_crc_errors": self.vesc.decoder.crc_errors if self.vesc else 0,
                 "lidar_errors": self.lidar.errors if self.lidar else 0}
 
@@ -193,12 +215,43 @@ class RealCar:
     def _drive(self, erpm: float, servo: float, steering: float) -> None:
         try:
             with self._cmd_lock:
+                gap = time.monotonic() - self._tick
+                if gap > self._pause_limit:  # stopped after the command was computed
+                    self._pause(gap)
+                    return
                 self.vesc.send(vesc.set_servo_pos(servo) + vesc.set_rpm(erpm))
+                gap = time.monotonic() - self._tick
+                if gap > self._pause_limit:  # stopped between the check and the write
+                    self._pause(gap)
+                    return
                 self._last_cmd = time.monotonic()
                 self._holding = False
                 self._steering = steering
         except CarFault as e:
             self._fault(e)
+
+    def _pause(self, gap: float) -> None:
+        """The loop's clock jumped by ``gap``: brake now, end the episode at this step."""
+        self._hold_now()
+        self.pauses += 1
+        if not self._hold_reason:
+            self._hold_reason = (f"the control loop paused for {gap:.2f} s (limit "
+                                 f"{self._pause_limit:.2f} s; the process was stopped or "
+                                 f"stalled)")
+
+    def _held_reading(self) -> Reading:
+        """The step that ends an episode on a hold: braked, a fresh reading saying why."""
+        reason, self._hold_reason = self._hold_reason, ""
+        self._hold_now()
+        warnings.warn(f"car braked, episode ended: {reason}", stacklevel=3)
+        # VESC replies to requests sent before a pause may still be queued: one round of
+        # requests first, so that the reading below answers requests sent after it
+        seq = self.vesc.seq
+        self._request_sensors()
+        self.vesc.wait(SENSORS if self.cfg.imu else SENSORS[:1], seq, self.cfg.sensor_timeout)
+        reading = self._fresh_reading()
+        reading.held = reason
+        return reading
 
     def _brake(self) -> None:
         """Best effort: a lost VESC is recorded once (``_device_error``) and told nothing more
@@ -239,8 +292,12 @@ class RealCar:
         except CarFault as e:
             self._fault(e)
 
-    def _next_tick(self) -> Reading:
+    def _next_tick(self) -> Reading | None:
+        """The reading at the next tick; None after a pause inside this step."""
         now = time.monotonic()
+        if now - self._tick > self._pause_limit:
+            self._pause(now - self._tick)
+            return None
         deadline = self._tick + self.period
         if now > deadline - REQUEST_LEAD:  # the learner missed this tick: take the next one
             self.overruns += 1
@@ -254,6 +311,9 @@ class RealCar:
         _sleep_until(deadline)
         t = time.monotonic()
         jitter = t - deadline
+        if jitter > self._pause_limit:  # stopped while waiting for the tick
+            self._pause(jitter)
+            return None
         self.ticks += 1
         self._jitter_sum += jitter
         self._jitter_max = max(self._jitter_max, jitter)
@@ -261,13 +321,15 @@ class RealCar:
         return self._read(t)
 
     def _fresh_reading(self) -> Reading:
-        """After a connect or a pause: wait for new VESC data and a new scan."""
+        """After a connect or a hold: wait for new VESC data and a live scan (after a pause,
+        the LiDAR reader drains the scans queued meanwhile first)."""
         c = self.cfg
         seq = self.vesc.seq
         self._request_sensors()
         self.vesc.wait(SENSORS if c.imu else SENSORS[:1], seq, c.sensor_timeout)
         latest = self.lidar.latest()
         self.lidar.wait_scan(latest[2] if latest else 0, c.scan_timeout)
+        self.lidar.wait_fresh(min(c.scan_timeout, LIVE_SCAN_AGE), c.connect_timeout)
         t = time.monotonic()
         self._tick = t
         self._imu_same = 0

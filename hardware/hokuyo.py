@@ -19,6 +19,8 @@ from . import DeviceLost, RealCarUnavailable
 
 DEFAULT_HOST, DEFAULT_PORT = "192.168.0.10", 10940
 LINE_CHARS = 64
+STAMP_WRAP = 1 << 24   # the sensor's ms counter is 24 bits (wraps after 4.66 h)
+CLOCK_DRIFT = 1e-3     # s/s: how fast the sensor-to-host clock offset may grow (1000 ppm)
 
 
 class ScipError(ValueError):
@@ -194,7 +196,12 @@ class HokuyoClient:
     QT on close. Checksums are verified on every line; after ``max_errors`` bad replies in a
     row, or a broken connection, it calls ``on_drop`` and reconnects (``reconnects`` tries);
     if that fails it calls ``on_error`` with a DeviceLost. ``latest()`` gives the newest scan
-    and when it arrived."""
+    and when it was taken, on the host's clock.
+
+    When a scan was taken comes from the sensor's own timestamp, not from when it was read:
+    scans queued in the socket (a frozen process, a stalled reader) arrive late but carry their
+    old stamps. The sensor clock maps to the host's by an offset (arrival - stamp) taken as the
+    smallest seen (the least-delayed scan), allowed to grow by CLOCK_DRIFT for clock drift."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  timeout: float = 1.0, max_errors: int = 5, reconnects: int = 3,
@@ -210,8 +217,9 @@ class HokuyoClient:
         self._framer = ReplyFramer()
         self._cond = threading.Condition()
         self._scan: np.ndarray | None = None
-        self._scan_t = -math.inf
+        self._scan_t = -math.inf   # when the newest scan was taken (host clock)
         self._seq = 0
+        self._clock = None         # (last raw stamp, unwrapped stamp s, offset s, arrival s)
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -232,6 +240,7 @@ class HokuyoClient:
         self.sock.settimeout(self.timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._framer = ReplyFramer()
+        self._clock = None  # a (re)connected sensor may have restarted its clock
         self._command(b"QT")  # a previous session may have left it streaming
         pp = self._command(b"PP")
         self.params = parse_params(pp)
@@ -278,7 +287,7 @@ class HokuyoClient:
 
     # streaming
     def latest(self):
-        """(ranges in m with NaN = no return, arrival time.monotonic(), seq) or None."""
+        """(ranges in m with NaN = no return, when taken (time.monotonic()), seq) or None."""
         with self._cond:
             if self._scan is None:
                 return None
@@ -293,6 +302,29 @@ class HokuyoClient:
                     return False
                 self._cond.wait(left)
             return self._seq > after_seq
+
+    def wait_fresh(self, max_age: float, timeout: float) -> bool:
+        """Wait until the newest scan was taken at most ``max_age`` s ago (after a pause: until
+        the reader has drained the scans queued meanwhile and reached a live one)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while time.monotonic() - self._scan_t > max_age and self.error is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.025))
+            return time.monotonic() - self._scan_t <= max_age
+
+    def _taken(self, stamp: int, arrival: float) -> float:
+        """The host time at which a scan of sensor timestamp ``stamp`` (ms) was taken."""
+        if self._clock is None:
+            unwrapped, offset = stamp / 1000.0, arrival - stamp / 1000.0
+        else:
+            raw, unwrapped, offset, last = self._clock
+            unwrapped += ((stamp - raw) % STAMP_WRAP) / 1000.0
+            offset = min(arrival - unwrapped, offset + CLOCK_DRIFT * (arrival - last))
+        self._clock = (stamp, unwrapped, offset, arrival)
+        return unwrapped + offset
 
     def _read_loop(self) -> None:
         bad = 0
@@ -329,8 +361,9 @@ class HokuyoClient:
                     continue
                 bad = 0
                 ranges = to_metres(scan.ranges_mm, self.dmin, self.dmax)
+                taken = self._taken(scan.timestamp, time.monotonic())
                 with self._cond:
-                    self._scan, self._scan_t = ranges, time.monotonic()
+                    self._scan, self._scan_t = ranges, taken
                     self._seq += 1
                     self._cond.notify_all()
             if bad >= self.max_errors:

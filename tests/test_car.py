@@ -23,9 +23,9 @@ PERIOD = 0.02
 
 
 def config(emu, **kw):
-    # staleness limits of 500 ms instead of 100: the machine running the tests is shared and
-    # often saturated, and the emulators run in the test's own process
-    kw = {"scan_timeout": 0.5, "sensor_timeout": 0.5, **kw}
+    # staleness and pause limits of 500 ms instead of 100: the machine running the tests is
+    # shared and often saturated, and the emulators run in the test's own process
+    kw = {"scan_timeout": 0.5, "sensor_timeout": 0.5, "pause_periods": 25, **kw}
     return envs.RealCarConfig(port=emu.vesc.port, lidar_host="127.0.0.1",
                               lidar_port=emu.ust.port, **kw)
 
@@ -359,3 +359,187 @@ def test_the_drivers_do_not_import_the_env_layer():
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
     assert envs.Reading is envs.mdp.Reading is __import__("hardware.types").types.Reading
+
+
+def test_the_lidar_client_ages_scans_by_the_sensor_timestamp():
+    client = hokuyo_client()
+    # scans every 25 ms, arriving 2-4 ms after they were taken (sensor clock = host - 100 s)
+    for k in range(10):
+        taken = client._taken((k * 25) % (1 << 24), 100.0 + k * 0.025 + 0.002 + 0.002 * (k % 2))
+    # the least delay (2 ms) is the clock offset, plus the drift allowance since (27 us)
+    assert taken == pytest.approx(100.0 + 9 * 0.025 + 0.002 + 0.027e-3, abs=1e-9)
+    # the process was stopped 4.5 s: the 180 scans taken meanwhile are read within 50 ms
+    # after it resumes, and are as old as their stamps say, not as fresh as their arrival
+    last = 100.0 + 9 * 0.025
+    ages = []
+    for k in range(10, 190):
+        stamp = k * 25
+        arrival = last + 4.5 + (k - 10) * 0.05 / 180
+        ages.append(arrival - client._taken(stamp, arrival))
+    # truly 4.475 s old (taken 25 ms after the last prompt one, read 4.5 s after it), less the
+    # 2 ms least delay inside the offset, the 27 us allowance before and the 1000 ppm drift
+    # allowance over the 4.496 s since the last arrival
+    assert ages[0] == pytest.approx(4.475 - 0.002 - 0.027e-3 - 4.496e-3, abs=1e-9)
+    assert ages[0] > ages[-1] > 0.03  # even the newest queued one is no live scan
+    # the 24-bit millisecond counter wraps: no jump in the host times
+    client._clock = None
+    t1 = client._taken((1 << 24) - 10, 50.0)
+    t2 = client._taken(15, 50.025)
+    assert t2 - t1 == pytest.approx(0.025, abs=1e-9)
+
+
+def hokuyo_client():
+    from hardware import hokuyo
+    return hokuyo.HokuyoClient("127.0.0.1", 1)
+
+
+FROZEN = textwrap.dedent("""
+    import os, signal, sys, time, warnings
+    import envs
+    from hardware import vesc
+    cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
+                             scan_timeout=0.5, sensor_timeout=0.5, pause_periods=10)
+    car = envs.real.make_real_car(cfg, envs.EnvConfig())
+    where = sys.argv[3]
+
+    stopped = []
+
+    def stop_here():  # once
+        if not stopped:
+            stopped.append(print("stopping", flush=True))
+            os.kill(os.getpid(), signal.SIGSTOP)
+
+    if where == "before_write":  # the command is computed, the process stops before the send
+        clamp = car._clamp
+        car._clamp = lambda *a: (stop_here() if car.ticks == 30 else None, clamp(*a))[1]
+    elif where == "in_write":  # stops between the last clock check and the write
+        send = car.vesc.send
+        car.vesc.send = lambda d: (stop_here() if car.ticks == 30 and vesc.set_rpm(6921) in d
+                                   else None, send(d))[1]
+    elif where == "waiting":  # the command went out; stops while waiting for the tick
+        wait = car.vesc.wait
+        car.vesc.wait = lambda *a: (stop_here() if car.ticks == 30 else None, wait(*a))[1]
+    car.start(0)
+    print("driving", flush=True)
+    warnings.simplefilter("ignore")
+    for k in range(2000):
+        r = car.step(1.5, 0.0)
+        if r.held:
+            age = time.monotonic() - car.lidar.latest()[1]
+            print(f"held {r.speed:.3f} {age:.3f} {car.pauses} {r.held}", flush=True)
+            break
+        if where == "between" and car.ticks == 30:
+            stop_here()
+    car.close()
+""")
+
+
+@pytest.mark.parametrize("where", ["between", "before_write", "in_write", "waiting",
+                                   "external"])
+def test_a_frozen_process_does_not_drive_on(where, tmp_path):
+    emu = Emulators()
+    try:
+        script = tmp_path / "frozen.py"
+        script.write_text(FROZEN)
+        proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
+                                 where], cwd=tmp_path, env={**os.environ, "PYTHONPATH": ROOT},
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "driving", proc.stderr.read()
+        if where == "external":  # at whatever point of a step it happens to be
+            deadline = time.monotonic() + 20
+            while emu.car.speed < 1.0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            proc.send_signal(signal.SIGSTOP)
+        else:
+            assert proc.stdout.readline().strip() == "stopping", proc.stderr.read()
+        deadline = time.monotonic() + 10
+        while _state(proc.pid) != "T":  # wait until it is really stopped
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        stopped_at = time.monotonic()
+        moving = emu.car.speed
+        time.sleep(1.5)  # past the firmware's 1 s timeout: the car coasted to a stop
+        assert emu.car.timed_out
+        t = time.monotonic()
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        held = out.split("held ", 1)[1].split()
+        speed, age, pauses = float(held[0]), float(held[1]), int(held[2])
+        assert "the control loop paused for" in out and pauses == 1, out
+        rpm_after = [e for e in emu.vesc.commands({"SET_RPM"}) if e[0] > t]
+        if where == "in_write":  # the one write under way goes out, and a brake right after
+            assert len(rpm_after) <= 1
+            if rpm_after:
+                after = [e for e in emu.vesc.commands() if e[0] >= rpm_after[0][0]]
+                nxt = next(e for e in after if e[1] in ("SET_RPM", "SET_CURRENT_BRAKE"))
+                assert nxt[1] == "SET_CURRENT_BRAKE" or len(after) > 1
+                brake = next(e for e in after if e[1] == "SET_CURRENT_BRAKE")
+                assert brake[0] - rpm_after[0][0] < 0.05
+        else:  # nothing computed before the freeze reaches the motor after it
+            assert rpm_after == [], rpm_after
+        assert brakes_after(emu, t)
+        # the reading that ended the episode is from after the freeze: the car stands still
+        # (it was moving before) and its scan is live, not one of those queued meanwhile
+        assert moving > 0.5 and abs(speed) < 0.05 and age < 0.3, (moving, speed, age)
+        print(f"{where}: stopped {t - stopped_at:.2f} s, first brake after SIGCONT "
+              f"{1e3 * (brakes_after(emu, t)[0] - t):.1f} ms, scan age {1e3 * age:.0f} ms")
+    finally:
+        emu.close()
+
+
+def _state(pid):
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0]
+
+
+class HeldAt:
+    """The simulated car, but the reading of chosen steps says the car stopped itself."""
+
+    def __init__(self, held_steps):
+        self.sim = envs.SimCar(envs.EnvConfig(lidar_noise=0.0))
+        self.held_steps, self.steps, self.calls = set(held_steps), 0, []
+
+    def start(self, seed):
+        return self.sim.start(seed)
+
+    def step(self, speed, steering):
+        self.steps += 1
+        r = self.sim.step(speed, steering)
+        if self.steps in self.held_steps:
+            r.held = "the deadman was released"
+        return r
+
+    def hold(self):
+        self.calls.append("hold")
+        self.sim.hold()
+
+    def resume(self):
+        self.calls.append("resume")
+        return self.sim.resume()
+
+    def close(self):
+        self.sim.close()
+
+    def info(self):
+        return self.sim.info()
+
+
+def test_a_held_reading_ends_the_episode_truncated_not_as_a_collision():
+    cfg = envs.EnvConfig(lidar_noise=0.0)
+    probe = envs.mdp.ResetFreeEnv(HeldAt(()), cfg, envs.base_policy(cfg), envs.indicator(cfg))
+    probe.reset(seed=0)
+    hit = next(k for k in range(1, 500) if probe.step(np.array([3.0, 0.0]))[2])
+    # the same run, but the step that hits the wall, and the first step of the reset after it,
+    # say the car stopped itself
+    car = HeldAt({hit, hit + 1})
+    env = envs.mdp.ResetFreeEnv(car, cfg, envs.base_policy(cfg), envs.indicator(cfg))
+    env.reset(seed=0)
+    for k in range(1, hit + 1):
+        _, _, terminated, truncated, info = env.step(np.array([3.0, 0.0]))
+        assert not terminated and (truncated == (k == hit))
+    assert env.collision and info["held"] == "the deadman was released"
+    assert car.calls == ["hold"]
+    _, info = env.reset()  # resume, the held reset step, resume again, then drive out
+    assert car.calls == ["hold", "resume", "resume"] and info["reset_steps"] > 1
+    assert not env.collision

@@ -13,10 +13,10 @@ import pytest
 from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# 500 ms staleness and write limits (100 / 50 ms by default): the machine running the tests is
-# shared and often saturated
+# 500 ms staleness, write and pause limits (100 / 50 / 100 ms by default): the machine running
+# the tests is shared and often saturated
 LENIENT = ["--real-car.scan-timeout", "0.5", "--real-car.sensor-timeout", "0.5",
-           "--real-car.write-timeout", "0.5"]
+           "--real-car.write-timeout", "0.5", "--real-car.pause-periods", "25"]
 SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
             "--learning-starts", "20", "--buffer-size", "2000"]
 
