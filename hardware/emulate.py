@@ -205,10 +205,23 @@ class VescEmulator:
 
 
 class UstEmulator:
-    """A UST-20LX on 127.0.0.1: SCIP 2.0 (VV, PP, II, BM, QT, RS, TM, MD, GD), 40 Hz scans of
-    the simulated car's scan. One client at a time, as the sensor allows."""
+    """A UST-20LX on 127.0.0.1, speaking SCIP 2.0 to any client, over the simulated car's scan.
+    One client at a time, as the sensor allows; a new connection starts in standby.
+
+    Commands: VV, PP, II (info); BM (laser on), QT (laser off, stop streaming), RS / RT (reset,
+    partial reset: standby, laser off, timer to 0), %SL (sleep; BM wakes it), %ST (state);
+    TM0 / TM1 / TM2 (time adjust mode on, time request, off; in adjust mode only TM, II, VV,
+    %ST, RS and RT are served, the rest answer status 10); GD / GE (one scan, distances /
+    with intensities, status 10 while the laser is off); MD / ME (streaming: start step, end
+    step, cluster count, skip interval, scan count; the echo counts down the scans left and
+    the stream stops, laser off, after the last). Cluster count n > 1 merges n steps into their
+    smallest valid range. Parameter errors answer the spec's status codes (01..07), an unknown
+    command 0E, a wrong length 0H / 0D, a tag over 16 characters 0G. Timestamps are the
+    sensor's ms timer at the time each scan was taken (scans every 25 ms)."""
 
     SCAN_PERIOD = 0.025
+    STATES = {"standby": b"000", "adjust": b"002", "single": b"003", "multi": b"004",
+              "sleep": b"005"}
 
     def __init__(self, car: EmulatedCar, host: str = "127.0.0.1", port: int = 0,
                  chunk: int = 0, seed: int = 0):
@@ -218,6 +231,7 @@ class UstEmulator:
         self.corrupt_next = 0       # corrupt a data line checksum of this many scans
         self.stall = False          # stop sending scans, keep the connection
         self.commands: deque = deque(maxlen=10_000)
+        self.t0 = car.t0            # the sensor's timer origin (RS / RT set it to now)
         self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.server.bind((host, port))
@@ -264,14 +278,15 @@ class UstEmulator:
             conn.sendall(data[i:i + n])
             i += n
 
+    def _stamp(self, t: float) -> int:
+        return int((t - self.t0) * 1000) & 0xFFFFFF
+
     def _serve(self, conn: socket.socket) -> None:
         buf = b""
-        streaming: bytes | None = None  # the MD echo while streaming
-        laser = False
+        self.state, self.stream = "standby", None
         next_scan = time.monotonic()
-        t0 = self.car.t0
         while not self._stop.is_set():
-            wait = max(0.0, next_scan - time.monotonic()) if streaming else 0.1
+            wait = max(0.0, next_scan - time.monotonic()) if self.stream else 0.1
             try:
                 ready, _, _ = select.select([conn], [], [], wait)
                 if ready:
@@ -283,75 +298,168 @@ class UstEmulator:
                     line, buf = buf.split(b"\n", 1)
                     line = line.rstrip(b"\r")
                     self.commands.append(line)
-                    streaming, laser = self._command(conn, line, streaming, laser, t0)
-                    if streaming:
-                        next_scan = time.monotonic()
-                if streaming and time.monotonic() >= next_scan:
+                    was = self.stream
+                    self._send(conn, self._command(line))
+                    if self.stream is not None and self.stream is not was:
+                        # the mirror spins on: the first scan is the next one it takes
+                        now = time.monotonic()
+                        next_scan = now + (-(now - self.t0)) % self.SCAN_PERIOD
+                if self.stream and time.monotonic() >= next_scan:
+                    taken = next_scan
                     next_scan += self.SCAN_PERIOD
-                    if time.monotonic() - next_scan > 0.2:
+                    if time.monotonic() - next_scan > 0.2:  # far behind: do not catch up
                         next_scan = time.monotonic()
-                    if not self.stall:
-                        self._send(conn, self._scan_reply(streaming, t0))
+                    reply = self._stream_scan(taken)
+                    if reply and not self.stall:
+                        self._send(conn, reply)
             except OSError:
                 return
 
-    def _scan_reply(self, echo: bytes, t0: float) -> bytes:
+    # --- scans ---
+    def _measure(self, start: int, end: int, cluster: int, intensity: bool) -> np.ndarray:
+        """Ranges in mm of steps start..end (error code 1 where nothing returns), merged by
+        ``cluster`` (the smallest valid range of each group); with ``intensity``, each range
+        followed by its intensity."""
         with self.car.lock:
             ranges = self.car.reading.scan
         mm = np.where(np.isfinite(ranges), np.round(ranges * 1000.0), 1).astype(np.int64)
-        mm = np.clip(mm, 1, DMAX)
-        stamp = int((time.monotonic() - t0) * 1000) & 0xFFFFFF
-        reply = hokuyo.encode_scan(echo, mm, stamp)
+        mm = np.clip(mm, 1, DMAX)[start:end + 1]
+        n = max(cluster, 1)
+        if n > 1:
+            groups = np.full(-(-len(mm) // n) * n, DMAX + 1, dtype=np.int64)
+            groups[:len(mm)] = mm
+            groups = groups.reshape(-1, n)
+            valid = np.where(groups >= DMIN, groups, DMAX + 1).min(1)
+            errors = np.where(groups < DMIN, groups, DMAX + 1).min(1)
+            mm = np.where(valid <= DMAX, valid, errors)  # all errors: the group's error code
+        if not intensity:
+            return mm
+        # a plausible return strength: strong up close, weaker far away, none on an error
+        strength = np.where(mm >= DMIN, np.clip(12000 - 1500 * mm / 1000.0, 500, 12000), 0)
+        return np.stack([mm, strength.astype(np.int64)], 1).reshape(-1)
+
+    def _scan(self, echo: bytes, status: bytes, taken: float, p: dict) -> bytes:
+        values = self._measure(p["start"], p["end"], p["cluster"], p["intensity"])
+        reply = hokuyo.encode_scan(echo, values, self._stamp(taken), status)
         if self.corrupt_next > 0:
             self.corrupt_next -= 1
             k = reply.index(b"\n", reply.index(b"\n", len(echo) + 1) + 1) + 10  # a data line
             reply = reply[:k] + (b"0" if reply[k:k + 1] != b"0" else b"1") + reply[k + 1:]
         return reply
 
-    def _command(self, conn, line: bytes, streaming, laser, t0):
-        cmd = line.split(b";", 1)[0]
+    def _stream_scan(self, taken: float) -> bytes | None:
+        """The next streamed scan (None: skipped by the scan interval); the last one of a
+        counted stream ends it."""
+        p = self.stream
+        if p["skip"] > 0:
+            p["skip"] -= 1
+            return None
+        p["skip"] = p["interval"]
+        left = 0
+        if p["count"]:
+            p["sent"] += 1
+            left = p["count"] - p["sent"]
+        echo = p["head"] + f"{left:02d}".encode() + p["tag"]
+        reply = self._scan(echo, b"99", taken, p)
+        if p["count"] and left == 0:  # the last scan: laser off, back to standby
+            self.stream, self.state = None, "standby"
+        return reply
 
-        def reply(status: bytes, lines=()):
-            body = line + b"\n" + hokuyo.data_line(status) + b"".join(lines) + b"\n"
-            self._send(conn, body)
+    # --- commands ---
+    def _command(self, line: bytes) -> bytes:
+        cmd, sep, tag = line.partition(b";")
+        code = cmd[:3] if cmd.startswith(b"%") else cmd[:2]
+        body = cmd[len(code):]
 
-        def info(pairs):
-            out = []
+        def reply(status: bytes, lines: bytes = b"") -> bytes:
+            return line + b"\n" + hokuyo.data_line(status) + lines + b"\n"
+
+        def info(pairs) -> bytes:
+            out = b""
             for k, v in pairs:
                 kv = f"{k}:{v}".encode()
-                out.append(kv + b";" + bytes((hokuyo.checksum(kv),)) + b"\n")
+                out += kv + b";" + bytes((hokuyo.checksum(kv),)) + b"\n"
             return out
 
-        if cmd == b"PP":
-            reply(b"00", info([("MODL", "UST-20LX (emulated)"), ("DMIN", DMIN), ("DMAX", DMAX),
-                               ("ARES", 1440), ("AMIN", 0), ("AMAX", 1080), ("AFRT", 540),
-                               ("SCAN", 2400)]))
-        elif cmd == b"VV":
-            reply(b"00", info([("VEND", "Hokuyo (emulated)"), ("PROD", "UST-20LX"),
-                               ("FIRM", "emu"), ("PROT", "SCIP 2.0"), ("SERI", "EMU00001")]))
-        elif cmd == b"II":
-            reply(b"00", info([("MODL", "UST-20LX"), ("LASR", "ON" if laser else "OFF"),
-                               ("SCSP", 2400), ("MESM", "Measuring" if streaming else "Idle"),
-                               ("SBPS", "Ethernet 100 [Mbps]"),
-                               ("TIME", hokuyo.encode(int((time.monotonic() - t0) * 1000)
-                                                      & 0xFFFFFF, 4).decode())]))
-        elif cmd == b"BM":
-            reply(b"02" if laser else b"00")
-            laser = True
-        elif cmd in (b"QT", b"RS"):
-            reply(b"00")
-            streaming, laser = None, False
-        elif cmd.startswith(b"TM"):
-            reply(b"00")
-        elif cmd.startswith(b"MD") and len(cmd) == 15:
-            reply(b"00")
-            streaming, laser = line, True
-        elif cmd.startswith(b"GD") and len(cmd) == 12:
-            reply_scan = self._scan_reply(line, t0).replace(b"\n99b\n", b"\n00P\n", 1)
-            self._send(conn, reply_scan)
-        else:
-            reply(b"0E")
-        return streaming, laser
+        handlers = {b"VV": 0, b"PP": 0, b"II": 0, b"BM": 0, b"QT": 0, b"RS": 0, b"RT": 0,
+                    b"%SL": 0, b"%ST": 0, b"TM": 1, b"GD": 10, b"GE": 10, b"MD": 13,
+                    b"ME": 13}
+        if code not in handlers:
+            return reply(b"0E")
+        if len(tag) > 16:
+            return reply(b"0G")
+        if len(body) != handlers[code]:
+            return reply(b"0H" if len(body) < handlers[code] else b"0D")
+        if self.state == "adjust" and code not in (b"TM", b"II", b"VV", b"%ST", b"RS", b"RT"):
+            return reply(b"10")  # the time adjust mode serves nothing else
+        now = time.monotonic()
+        if code == b"VV":
+            return reply(b"00", info([("VEND", "Hokuyo (emulated)"), ("PROD", "UST-20LX"),
+                                      ("FIRM", "emu"), ("PROT", "SCIP 2.0"),
+                                      ("SERI", "EMU00001")]))
+        if code == b"PP":
+            return reply(b"00", info([("MODL", "UST-20LX (emulated)"), ("DMIN", DMIN),
+                                      ("DMAX", DMAX), ("ARES", 1440), ("AMIN", 0),
+                                      ("AMAX", 1080), ("AFRT", 540), ("SCAN", 2400)]))
+        if code == b"II":
+            laser = self.state in ("single", "multi")
+            return reply(b"00", info([("MODL", "UST-20LX"), ("LASR", "ON" if laser else "OFF"),
+                                      ("SCSP", 2400),
+                                      ("MESM", "Measuring" if self.stream else "Idle"),
+                                      ("SBPS", "Ethernet 100 [Mbps]"),
+                                      ("TIME", hokuyo.encode(self._stamp(now), 4).decode())]))
+        if code == b"%ST":
+            return reply(b"00", hokuyo.data_line(self.STATES[self.state]))
+        if code == b"BM":
+            if self.state in ("single", "multi"):
+                return reply(b"02")  # already on
+            self.state = "single"
+            return reply(b"00")
+        if code in (b"QT", b"%SL"):
+            self.stream = None
+            self.state = "standby" if code == b"QT" else "sleep"
+            return reply(b"00")
+        if code in (b"RS", b"RT"):
+            self.stream, self.state, self.t0 = None, "standby", now
+            return reply(b"00")
+        if code == b"TM":
+            control = body[:1]
+            if control not in (b"0", b"1", b"2"):
+                return reply(b"01")
+            if control == b"0":
+                if self.state == "adjust":
+                    return reply(b"02")
+                self.stream, self.state = None, "adjust"  # the laser goes off
+                return reply(b"00")
+            if self.state != "adjust":
+                return reply(b"03" if control == b"2" else b"04")
+            if control == b"2":
+                self.state = "standby"
+                return reply(b"00")
+            return reply(b"00", hokuyo.data_line(hokuyo.encode(self._stamp(now), 4)))
+        # GD / GE / MD / ME: start step (4), end step (4), cluster count (2)
+        fields = [(body[0:4], b"01"), (body[4:8], b"02"), (body[8:10], b"03")]
+        if code in (b"MD", b"ME"):
+            fields += [(body[10:11], b"06"), (body[11:13], b"07")]
+        for text, status in fields:
+            if not text.isdigit():
+                return reply(status)
+        start, end, cluster = int(body[0:4]), int(body[4:8]), int(body[8:10])
+        if end > 1080:
+            return reply(b"04")
+        if end < start:
+            return reply(b"05")
+        p = {"start": start, "end": end, "cluster": cluster,
+             "intensity": code in (b"GE", b"ME")}
+        if code in (b"GD", b"GE"):
+            if self.state not in ("single", "multi"):
+                return reply(b"10")  # the laser is off
+            return self._scan(line, b"00", now, p)
+        # MD / ME switch the laser on themselves; the scans follow, taken from now on
+        p.update(interval=int(body[10:11]), count=int(body[11:13]), sent=0, skip=0,
+                 head=cmd[:-2], tag=sep + tag)
+        self.stream, self.state = p, "multi"
+        return reply(b"00")
 
 
 class Emulators:

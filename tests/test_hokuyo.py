@@ -180,14 +180,157 @@ def test_client_refuses_no_sensor_and_a_silent_one():
         assert time.monotonic() - t < 1.5
 
 
-def test_emulator_answers_single_shot_and_info_commands(ust):
-    with socket.create_connection(("127.0.0.1", ust.port), timeout=1.0) as s:
-        framer, replies = hokuyo.ReplyFramer(), []
-        s.sendall(b"VV\nII\nGD0000108001;tag7\n")
-        while len(replies) < 3:
-            replies += [hokuyo.parse_reply(b) for b in framer.feed(s.recv(65536))]
-    vv, ii, gd = replies
-    assert hokuyo.parse_params(vv)["PROT"] == "SCIP 2.0"
-    assert hokuyo.parse_params(ii)["LASR"] == "OFF"
-    assert gd.echo == b"GD0000108001;tag7" and gd.status == b"00"
-    assert hokuyo.parse_scan(gd).ranges_mm.shape == (1081,)
+class Session:
+    """A bare SCIP client on one connection: raw reply blocks, for byte-exact checks."""
+
+    def __init__(self, port):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=2.0)
+        self.framer, self.blocks = hokuyo.ReplyFramer(), []
+
+    def ask(self, line: bytes, replies: int = 1) -> list[bytes]:
+        self.sock.sendall(line + b"\n")
+        return self.read(replies)
+
+    def read(self, replies: int, timeout: float = 5.0) -> list[bytes]:
+        deadline = time.monotonic() + timeout
+        while len(self.blocks) < replies:
+            self.sock.settimeout(max(0.01, deadline - time.monotonic()))
+            data = self.sock.recv(65536)
+            assert data, "connection closed"
+            self.blocks += self.framer.feed(data)
+        out, self.blocks = self.blocks[:replies], self.blocks[replies:]
+        return out
+
+    def idle(self, seconds: float) -> bytes:
+        """Whatever arrives within ``seconds`` (nothing, when the sensor is quiet)."""
+        self.sock.settimeout(seconds)
+        try:
+            return self.sock.recv(65536)
+        except socket.timeout:
+            return b""
+
+
+@pytest.fixture
+def still():
+    """The emulated UST over a car that stands still without LiDAR noise: a fixed scan."""
+    from envs.config import EnvConfig
+    car = EmulatedCar(EnvConfig(lidar_noise=0.0), seed=0)
+    emu = UstEmulator(car)
+    yield emu, Session(emu.port)
+    emu.kill()
+    car.close()
+
+
+# status line checksums, by hand: (sum of the two chars & 0x3F) + 0x30
+#   "00" 0x60 -> 'P', "01" -> 'Q', "02" -> 'R', "03" -> 'S', "04" -> 'T', "05" -> 'U',
+#   "06" -> 'V', "07" -> 'W', "10" 0x61 -> 'Q', "0D" 0x74 -> 'd', "0E" 0x75 -> 'e',
+#   "0G" 0x77 -> 'g', "0H" 0x78 -> 'h', "99" 0x72 -> 'b'
+
+
+def test_info_commands_and_unknown_ones(still):
+    emu, s = still
+    vv, ii, pp = s.ask(b"VV"), s.ask(b"II;t1"), s.ask(b"PP")
+    assert hokuyo.parse_params(hokuyo.parse_reply(vv[0]))["PROT"] == "SCIP 2.0"
+    ii = hokuyo.parse_reply(ii[0])
+    assert ii.echo == b"II;t1" and hokuyo.parse_params(ii)["LASR"] == "OFF"
+    assert hokuyo.parse_params(hokuyo.parse_reply(pp[0]))["AMAX"] == "1080"
+    assert s.ask(b"XY") == [b"XY\n0Ee\n\n"]
+    assert s.ask(b"GD00001080") == [b"GD00001080\n0Hh\n\n"]  # too short
+    assert s.ask(b"BM;" + b"x" * 17) == [b"BM;" + b"x" * 17 + b"\n0Gg\n\n"]  # tag too long
+
+
+def test_laser_state_sleep_and_wake(still):
+    emu, s = still
+    assert s.ask(b"%ST") == [b"%ST\n00P\n000@\n\n"]  # standby ("000": 0x90 & 0x3F + 0x30 -> '@')
+    assert s.ask(b"BM") == [b"BM\n00P\n\n"]
+    assert s.ask(b"BM") == [b"BM\n02R\n\n"]  # already on
+    assert s.ask(b"%ST") == [b"%ST\n00P\n003C\n\n"]  # single scan state (0x93 -> 'C')
+    assert s.ask(b"%SL") == [b"%SL\n00P\n\n"]
+    assert s.ask(b"%ST") == [b"%ST\n00P\n005E\n\n"]  # sleep
+    assert s.ask(b"GD0000108001") == [b"GD0000108001\n10Q\n\n"]  # asleep: laser off
+    assert s.ask(b"BM") == [b"BM\n00P\n\n"]  # wakes it
+    assert s.ask(b"QT") == [b"QT\n00P\n\n"]
+    assert s.ask(b"%ST") == [b"%ST\n00P\n000@\n\n"]
+
+
+def test_time_sync_follows_the_adjust_mode(still):
+    emu, s = still
+    assert s.ask(b"TM1") == [b"TM1\n04T\n\n"]  # not in adjust mode
+    assert s.ask(b"TM2") == [b"TM2\n03S\n\n"]  # already off
+    assert s.ask(b"TM7") == [b"TM7\n01Q\n\n"]  # invalid control code
+    assert s.ask(b"BM") == [b"BM\n00P\n\n"]
+    assert s.ask(b"TM0") == [b"TM0\n00P\n\n"]
+    assert s.ask(b"TM0") == [b"TM0\n02R\n\n"]  # already on
+    assert s.ask(b"GD0000108001") == [b"GD0000108001\n10Q\n\n"]  # only TM & co. served
+    assert s.ask(b"%ST") == [b"%ST\n00P\n002B\n\n"]  # time adjustment state
+    t = time.monotonic()
+    (tm1,) = s.ask(b"TM1;sync")
+    lines = tm1.split(b"\n")
+    assert lines[:2] == [b"TM1;sync", b"00P"] and tm1.endswith(b"\n\n") and len(lines) == 5
+    stamp = hokuyo.decode(hokuyo.strip_checksum(lines[2]))  # 4 chars + checksum
+    assert len(lines[2]) == 5
+    assert abs(stamp - 1000 * (t - emu.t0)) < 200  # the sensor's ms timer
+    assert s.ask(b"TM2") == [b"TM2\n00P\n\n"]
+    assert s.ask(b"GD0000108001") == [b"GD0000108001\n10Q\n\n"]  # TM0 put the laser off
+    assert s.ask(b"RS") == [b"RS\n00P\n\n"]  # RS: the timer restarts at 0
+    s.ask(b"TM0")
+    (tm1,) = s.ask(b"TM1")
+    assert hokuyo.decode(hokuyo.strip_checksum(tm1.split(b"\n")[2])) < 200
+    s.ask(b"TM2")
+
+
+def test_single_scans_take_steps_clusters_and_intensities(still):
+    emu, s = still
+    assert s.ask(b"GD0000108001") == [b"GD0000108001\n10Q\n\n"]  # laser off: refused
+    s.ask(b"BM")
+    full = hokuyo.parse_scan(hokuyo.parse_reply(s.ask(b"GD0000108001")[0])).ranges_mm
+    assert full.shape == (1081,) and 500 < full.min() and full.max() < 2500
+    (part,) = s.ask(b"GD0100020001;tag")
+    reply = hokuyo.parse_reply(part)
+    assert reply.echo == b"GD0100020001;tag" and reply.status == b"00"
+    assert np.array_equal(hokuyo.parse_scan(reply).ranges_mm, full[100:201])  # 101 steps
+    # cluster count 3: 34 values (the last group holds 2 steps), each its group's minimum
+    merged = hokuyo.parse_scan(hokuyo.parse_reply(s.ask(b"GD0100020003")[0])).ranges_mm
+    assert len(merged) == 34 and merged[0] == full[100:103].min()
+    assert merged[-1] == full[199:201].min()
+    assert np.array_equal(merged, [full[k:min(k + 3, 201)].min() for k in range(100, 201, 3)])
+    # GE: distance and intensity interleaved, 3 chars each
+    ge = hokuyo.parse_scan(hokuyo.parse_reply(s.ask(b"GE0100020001")[0])).ranges_mm
+    assert len(ge) == 2 * 101 and np.array_equal(ge[0::2], full[100:201])
+    assert (ge[1::2] > 0).all()
+    assert s.ask(b"GD0000200001") == [b"GD0000200001\n04T\n\n"]  # end step out of range
+    assert s.ask(b"GD0200010001") == [b"GD0200010001\n05U\n\n"]  # end before start
+    assert s.ask(b"GD00001080011") == [b"GD00001080011\n0Dd\n\n"]  # too long
+    assert s.ask(b"GDx200010001") == [b"GDx200010001\n01Q\n\n"]  # start not numeric
+    assert s.ask(b"GD00000100x1") == [b"GD00000100x1\n03S\n\n"]  # cluster not numeric
+
+
+def test_md_counts_down_skips_scans_and_stops(still):
+    emu, s = still
+    # 3 scans of steps 540-542, every third scan (skip interval 2)
+    assert s.ask(b"MD0540054201203;c") == [b"MD0540054201203;c\n00P\n\n"]
+    scans = s.read(3)
+    echoes = [hokuyo.parse_reply(b).echo for b in scans]
+    assert echoes == [b"MD0540054201202;c", b"MD0540054201201;c", b"MD0540054201200;c"]
+    parsed = [hokuyo.parse_scan(hokuyo.parse_reply(b)) for b in scans]
+    assert all(len(p.ranges_mm) == 3 for p in parsed)
+    stamps = np.diff([p.timestamp for p in parsed])
+    assert np.all(np.abs(stamps - 75) <= 1), stamps  # taken 3 x 25 ms apart
+    assert s.idle(0.3) == b""  # and then it stops
+    assert s.ask(b"%ST") == [b"%ST\n00P\n000@\n\n"]  # laser off, standby
+    # ME streams distances and intensities; QT stops an endless stream
+    assert s.ask(b"ME0000001001000")[0] == b"ME0000001001000\n00P\n\n"
+    (me,) = s.read(1)
+    assert hokuyo.parse_reply(me).echo == b"ME0000001001000"  # 00: endless, stays 00
+    assert len(hokuyo.parse_scan(hokuyo.parse_reply(me)).ranges_mm) == 2 * 11
+    s.sock.sendall(b"QT\n")
+    deadline = time.monotonic() + 5
+    while True:  # scans already on their way, then the QT reply
+        (b,) = s.read(1)
+        if b.startswith(b"QT"):
+            break
+        assert time.monotonic() < deadline
+    assert b == b"QT\n00P\n\n" and s.idle(0.2) == b""
+    assert s.ask(b"MD0000200001000") == [b"MD0000200001000\n04T\n\n"]
+    assert s.ask(b"MD00001080010x0") == [b"MD00001080010x0\n07W\n\n"]  # count
+    assert s.ask(b"MD0000108001x00") == [b"MD0000108001x00\n06V\n\n"]  # interval
