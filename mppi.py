@@ -612,12 +612,16 @@ def main() -> None:
             writer.add_scalar("charts/mean_speed", speed_sum / ep_len, global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            held = info.get("held")  # the car stopped itself (the episode ended truncated)
+            if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
             obs, info = env.reset()
             writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
             left = (args.total_episodes - episode) * ep_len / max(sps, 1e-9)
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {left / 60:.1f} min", flush=True)
+                  f"ETA {left / 60:.1f} min" + (f" (held: {held})" if held else ""), flush=True)
     except KeyboardInterrupt:
         print("interrupted: stopping the car", file=sys.stderr)
     except envs.RealCarUnavailable as e:  # a lost device (the car has braked)

@@ -620,12 +620,16 @@ def main() -> None:
                 writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
+                if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                    writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                    writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
                 if "episode_path" in info:
                     np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
                 left = (args.total_episodes - episode) * np.mean(ep_lengths) / max(sps, 1e-9)
                 print(f"episode {episode}/{args.total_episodes} return {e['return']:.2f} "
                       f"length {length} collisions {collisions} SPS {sps:.0f} "
-                      f"ETA {left / 60:.1f} min", flush=True)
+                      f"ETA {left / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
+                      flush=True)
                 ep[i] = None
                 if episode >= args.total_episodes:
                     checkpoint()

@@ -527,6 +527,9 @@ def main() -> None:
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
+            if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
             if reset_steps is not None:
                 writer.add_scalar("charts/reset_steps", reset_steps, global_step)
             if done_updates > 0:
@@ -541,7 +544,8 @@ def main() -> None:
             eta = elapsed / (episode - start_episode) * (args.total_episodes - episode)
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {eta / 60:.1f} min", flush=True)
+                  f"ETA {eta / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
+                  flush=True)
     except KeyboardInterrupt:  # the second Ctrl-C
         stop["why"] = "interrupted twice (not saved after the last checkpoint)"
     except envs.RealCarUnavailable as e:  # the first reset, or anywhere outside a step

@@ -1023,6 +1023,9 @@ def main() -> None:
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
             writer.add_scalar("charts/updates", updates, global_step)
+            if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
             stats.log(writer, global_step, misses)
             if metrics:  # means over this episode's updates (one host sync)
                 means = torch.stack([torch.stack(list(m.values())) for m in metrics]).mean(0)
@@ -1034,7 +1037,8 @@ def main() -> None:
             plan = f" plan {np.median(stats.ms):.0f} ms" if stats.ms else ""
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {length} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {left / 60:.1f} min{plan}", flush=True)
+                  f"ETA {left / 60:.1f} min{plan}" + (f" (held: {info['held']})" if info.get("held") else ""),
+                  flush=True)
             if episode < args.total_episodes and not stop.requested:
                 obs, info = env.reset()
                 writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)

@@ -27,6 +27,25 @@ class RealCarConfig:
     """Hokuyo UST-20LX address"""
     lidar_port: int = 10940
     """Hokuyo UST-20LX TCP port"""
+    # --- the operator's gamepad (the F1TENTH mapping: RB autonomy deadman, LB manual) ---
+    deadman: bool = True
+    """the learner and MPPI drive only while the deadman button is held; releasing it brakes
+    and ends the episode. --real-car.no-deadman: no gamepad, for a bench run (said at start)"""
+    gamepad: str = "/dev/input/js0"
+    """the gamepad's Linux joystick device"""
+    deadman_button: int = 5
+    """button to hold for the learner / MPPI to drive (F1TENTH: 5, RB)"""
+    takeover_button: int = 4
+    """button to hold to drive by hand with the sticks (F1TENTH: 4, LB); it takes the car from
+    the learner (a logged intervention, the episode ends truncated)"""
+    speed_axis: int = 1
+    """stick axis of the manual speed (F1TENTH: 1, left stick; pushed up reads negative)"""
+    steering_axis: int = 3
+    """stick axis of the manual steering (F1TENTH: 3, right stick; left reads negative)"""
+    manual_speed: float = 2.0
+    """manual speed at full stick, m/s (then clamped like every command)"""
+    manual_steering: float = 0.34
+    """manual steering at full stick, rad (then clamped like every command)"""
     # --- conversions (F1TENTH defaults) ---
     speed_to_erpm_gain: float = 4614.0
     """ERPM = gain * speed (m/s) + offset; a negative gain reverses the motor direction"""
@@ -122,6 +141,19 @@ class RealCarConfig:
                              f"on a busy machine), got {self.pause_periods}")
         if not 0 < self.lidar_port < 65536:
             raise ValueError(f"--real-car.lidar-port must be 1..65535, got {self.lidar_port}")
+        for name in ("deadman_button", "takeover_button", "speed_axis", "steering_axis"):
+            if not 0 <= getattr(self, name) <= 255:
+                raise ValueError(f"--real-car.{_flag(name)} must be 0..255 (a joystick event "
+                                 f"number), got {getattr(self, name)}")
+        if self.deadman_button == self.takeover_button:
+            raise ValueError(f"--real-car.deadman-button and --real-car.takeover-button must "
+                             f"differ, both are {self.deadman_button}")
+        for name in ("manual_speed", "manual_steering"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"--real-car.{_flag(name)} must be >= 0, got "
+                                 f"{getattr(self, name)}")
+        if self.deadman and not self.gamepad:
+            raise ValueError("--real-car.gamepad must not be empty (or --real-car.no-deadman)")
         if not self.port or not self.lidar_host:
             raise ValueError("--real-car.port and --real-car.lidar-host must not be empty")
         return self

@@ -15,6 +15,13 @@ the wheel speed, the IMU). Safety does not depend on the learner:
   drops the command computed before it (checked again right before and after the write), drains
   the LiDAR stream to a live scan (scans are aged by the sensor's own timestamp, so the ones
   queued meanwhile look old) and returns a reading marked ``held``: the episode ends there;
+- the deadman (F1TENTH habit): the learner drives only while the gamepad's deadman button is
+  held. Releasing it brakes at once (from the gamepad's reader thread) and ends the episode
+  (``held``); ``start`` and ``resume`` wait until it is held again. Holding the takeover
+  button hands the car to the sticks: the watchdog thread drives the clamped manual command
+  every period while it is held, the learner's commands are dropped, the episode ends
+  (``held``), and interventions and manual steps are counted. A gamepad that goes away is a
+  lost device (``DeviceLost``);
 - ``close`` brakes until the wheels stop; it runs on a normal end, on an exception (the
   scripts close the env in ``finally``), at interpreter exit (atexit) and on SIGTERM, whose
   handler raises ``Terminated`` (a KeyboardInterrupt, so the scripts' Ctrl-C path saves and
@@ -27,11 +34,10 @@ import math
 import signal
 import threading
 import time
-import warnings
 
 import numpy as np
 
-from . import CarFault, RealCarUnavailable, SensorFault, hokuyo, vesc
+from . import CarFault, RealCarUnavailable, SensorFault, gamepad, hokuyo, vesc
 from .types import Reading
 
 CONTROL_PERIOD = 0.02   # s, the paper's control period
@@ -53,6 +59,7 @@ class RealCar:
         self.cfg, self.period = cfg, period
         self.vesc: vesc.VescSerial | None = None
         self.lidar: hokuyo.HokuyoClient | None = None
+        self.gamepad: gamepad.Gamepad | None = None
         self.connected = self._closed = False
         self._error: CarFault | None = None
         self._cmd_lock = threading.RLock()
@@ -71,7 +78,8 @@ class RealCar:
         self._prev_speed = 0.0
         # loop statistics
         self.ticks = self.overruns = self.watchdog_trips = self.nonfinite_commands = 0
-        self.pauses = 0
+        self.pauses = self.interventions = self.manual_steps = 0
+        self._manual = False           # the takeover button is held: the sticks drive
         self._jitter_sum = self._jitter_max = 0.0
         self._scan_age = math.nan
 
@@ -94,6 +102,18 @@ class RealCar:
             self._watchdog = threading.Thread(target=self._watchdog_loop, name="car-watchdog",
                                               daemon=True)
             self._watchdog.start()  # from now on the VESC is fed brake commands
+            if cfg.deadman:
+                try:
+                    self.gamepad = gamepad.Gamepad(cfg.gamepad, on_change=self._on_gamepad,
+                                                   on_error=self._device_error).connect()
+                except RealCarUnavailable as e:
+                    raise RealCarUnavailable(f"{e}: the deadman needs it; set "
+                                             f"--real-car.gamepad, or --real-car.no-deadman "
+                                             f"for a bench run") from None
+            else:
+                print("note: --real-car.no-deadman: no deadman gamepad, the car drives "
+                      "whenever the script runs (a bench run, wheels off the ground)",
+                      flush=True)
             try:
                 self.lidar = hokuyo.HokuyoClient(cfg.lidar_host, cfg.lidar_port,
                                                  timeout=cfg.connect_timeout,
@@ -135,6 +155,7 @@ class RealCar:
         self.connect()
         self._raise_fault()
         self._hold_now()
+        self._wait_to_drive()
         return self._fresh_reading()
 
     def step(self, speed: float, steering: float) -> Reading:
@@ -164,7 +185,7 @@ class RealCar:
 
     def resume(self) -> Reading:
         self._raise_fault()
-        self._hold_reason = ""  # the episode it ended is over
+        self._wait_to_drive()
         return self._fresh_reading()
 
     def close(self) -> None:
@@ -193,7 +214,8 @@ class RealCar:
         return {"loop_jitter_ms": 1e3 * self._jitter_sum / n,
                 "loop_jitter_max_ms": 1e3 * self._jitter_max, "loop_overruns": self.overruns,
                 "watchdog_trips": self.watchdog_trips, "scan_age_ms": 1e3 * self._scan_age,
-                "pauses": self.pauses,
+                "pauses": self.pauses, "interventions": self.interventions,
+                "manual_steps": self.manual_steps,
                 "vesc_crc_errors": self.vesc.decoder.crc_errors if self.vesc else 0,
                 "lidar_errors": self.lidar.errors if self.lidar else 0}
 
@@ -215,6 +237,8 @@ class RealCar:
     def _drive(self, erpm: float, servo: float, steering: float) -> None:
         try:
             with self._cmd_lock:
+                if not self._may_drive():
+                    return
                 gap = time.monotonic() - self._tick
                 if gap > self._pause_limit:  # stopped after the command was computed
                     self._pause(gap)
@@ -230,6 +254,72 @@ class RealCar:
         except CarFault as e:
             self._fault(e)
 
+    # --- the deadman and the takeover ---
+    def _allowed(self) -> bool:
+        """The learner may drive: the deadman is held and the sticks do not drive."""
+        if not self.cfg.deadman:
+            return True
+        pad = self.gamepad
+        return (pad.error is None and pad.button(self.cfg.deadman_button)
+                and not pad.button(self.cfg.takeover_button))
+
+    def _may_drive(self) -> bool:
+        if self._allowed():
+            return True
+        self._hold(f"the deadman (button {self.cfg.deadman_button}) is not held")
+        return False
+
+    def _hold(self, reason: str) -> None:
+        """Brake now; the next step ends the episode with ``reason`` (the first one stays)."""
+        with self._cmd_lock:
+            self._hold_now()
+            if not self._hold_reason:
+                self._hold_reason = reason
+
+    def _on_gamepad(self, kind: int, number: int, value: int) -> None:
+        """From the gamepad's reader thread, at once on every event."""
+        c = self.cfg
+        if kind != gamepad.BUTTON:
+            return
+        if number == c.takeover_button:
+            with self._cmd_lock:
+                if value and not self._manual:
+                    self.interventions += 1
+                    self._manual = True
+                    self._hold(f"takeover: the operator drives (button {number})")
+                elif not value and self._manual:
+                    self._manual = False
+                    self._hold_now()
+        elif number == c.deadman_button and not value:
+            self._hold(f"the deadman (button {number}) was released")
+
+    def _manual_drive(self) -> bool:
+        """The watchdog's turn while the takeover button is held: the sticks' command, clamped
+        (None of the learner's). False when the sticks do not drive."""
+        pad, c = self.gamepad, self.cfg
+        if not self._manual or pad is None or pad.error is not None:
+            return False
+        cmd = self._clamp(-c.manual_speed * pad.axis(c.speed_axis),
+                          -c.manual_steering * pad.axis(c.steering_axis))
+        erpm, servo, steering = cmd
+        try:
+            self.vesc.send(vesc.set_servo_pos(servo) + vesc.set_rpm(erpm))
+        except CarFault:
+            return False
+        self._steering = steering
+        self.manual_steps += 1
+        return True
+
+    def _wait_to_drive(self) -> None:
+        """Until the deadman is held (and the sticks let go); the car stays braked meanwhile."""
+        if not self._allowed():
+            print(f"waiting for the deadman: hold button {self.cfg.deadman_button} to drive "
+                  f"(button {self.cfg.takeover_button} drives by hand)", flush=True)
+            while not self._allowed():
+                self._raise_fault()
+                time.sleep(0.01)
+        self._hold_reason = ""  # whatever ended the last episode is over
+
     def _pause(self, gap: float) -> None:
         """The loop's clock jumped by ``gap``: brake now, end the episode at this step."""
         self._hold_now()
@@ -243,7 +333,7 @@ class RealCar:
         """The step that ends an episode on a hold: braked, a fresh reading saying why."""
         reason, self._hold_reason = self._hold_reason, ""
         self._hold_now()
-        warnings.warn(f"car braked, episode ended: {reason}", stacklevel=3)
+        print(f"car braked, episode ended: {reason}", flush=True)
         # VESC replies to requests sent before a pause may still be queued: one round of
         # requests first, so that the reading below answers requests sent after it
         seq = self.vesc.seq
@@ -275,7 +365,7 @@ class RealCar:
         while not self._stop_watchdog.is_set():
             with self._cmd_lock:
                 age = time.monotonic() - self._last_cmd
-                if age >= timeout:
+                if age >= timeout and not self._manual_drive():
                     if not self._holding:  # the learner stalled mid-episode
                         self.watchdog_trips += 1
                         self._holding = True
@@ -417,6 +507,8 @@ class RealCar:
             self.vesc.close()
         if self.lidar is not None:
             self.lidar.close()
+        if self.gamepad is not None:
+            self.gamepad.close()
         atexit.unregister(self.close)
         if self._old_sigterm is not None:
             try:

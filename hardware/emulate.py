@@ -4,7 +4,11 @@ the simulator's physics (``envs.sim.SimCar``, stepped in real time every 20 ms).
 
     python -m hardware.emulate            # prints the flags to pass, runs until Ctrl-C
     python sac.py --real --real-car.port /dev/pts/N --real-car.lidar-host 127.0.0.1 \\
-        --real-car.lidar-port P
+        --real-car.lidar-port P --real-car.gamepad /dev/pts/M
+
+A gamepad is emulated too (a pty giving the kernel's joystick events); typed into the
+emulator: ``d`` + Enter toggles the deadman button, ``t`` the takeover button, ``u`` unplugs
+it. A status line is printed on every motor state change (rpm, brake, coast, timeout).
 
 The emulated firmware follows the real one: SET_RPM drives the speed controller, a brake
 current brakes, and if no motor command or ALIVE arrives for 1 s it coasts (timeout brake
@@ -12,11 +16,14 @@ current 0 A). The servo holds its last position. Faults can be injected for test
 """
 from __future__ import annotations
 
+import fcntl
 import math
 import os
 import select
 import socket
+import struct
 import sys
+import termios
 import threading
 import time
 import tty
@@ -27,7 +34,7 @@ import numpy as np
 
 from envs.config import EnvConfig
 
-from . import hokuyo, vesc
+from . import gamepad, hokuyo, vesc
 
 GAIN, OFFSET = 4614.0, 0.0               # the emulated car's true ERPM per m/s
 SERVO_GAIN, SERVO_OFFSET = -1.2135, 0.5304
@@ -69,6 +76,11 @@ class EmulatedCar:
     @property
     def timed_out(self) -> bool:
         return time.monotonic() - self.last_motor_cmd > FIRMWARE_TIMEOUT
+
+    @property
+    def motor(self) -> str:
+        """What the motor does now: rpm, brake, coast, or timeout (coasting, no commands)."""
+        return "timeout" if self.timed_out else self.mode
 
     def _run(self) -> None:
         next_t = time.monotonic()
@@ -462,6 +474,83 @@ class UstEmulator:
         return reply(b"00")
 
 
+class EmulatedGamepad:
+    """A gamepad on a pseudo-terminal: the kernel's js_event bytes (8 per change). The kernel
+    reports every button and axis once (INIT events) to each process that opens the device; a
+    pty cannot tell when it is opened, so the whole state is re-sent as INIT events whenever no
+    byte is waiting to be read (every 0.1 s): whoever opens it next learns the state first."""
+
+    def __init__(self, buttons: int = 11, axes: int = 8):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)  # bytes pass unchanged
+        self.port = os.ttyname(self.slave)
+        self.t0 = time.monotonic()
+        self.buttons, self.axes = [0] * buttons, [0] * axes
+        self.unplugged = False
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._report()
+        self._thread = threading.Thread(target=self._refresh, name="emu-gamepad", daemon=True)
+        self._thread.start()
+
+    @property
+    def held(self) -> set[int]:
+        return {b for b, v in enumerate(self.buttons) if v}
+
+    def _emit(self, value: int, kind: int, number: int) -> float:
+        """Write one event; returns when (time.monotonic())."""
+        with self._lock:
+            t = time.monotonic()
+            if not self.unplugged:
+                os.write(self.master, gamepad.encode_event(int(1000 * (t - self.t0)), value,
+                                                           kind, number))
+            return t
+
+    def _report(self) -> None:
+        for b, v in enumerate(self.buttons):
+            self._emit(v, gamepad.BUTTON | gamepad.INIT, b)
+        for a, v in enumerate(self.axes):
+            self._emit(v, gamepad.AXIS | gamepad.INIT, a)
+
+    def _refresh(self) -> None:
+        while not self._stop.wait(0.1):
+            try:
+                waiting = struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD,
+                                                         b"\0\0\0\0"))[0]
+            except OSError:
+                return
+            if waiting == 0:
+                self._report()
+
+    def press(self, button: int) -> float:
+        self.buttons[button] = 1
+        return self._emit(1, gamepad.BUTTON, button)
+
+    def release(self, button: int) -> float:
+        self.buttons[button] = 0
+        return self._emit(0, gamepad.BUTTON, button)
+
+    def move(self, axis: int, value: float) -> float:
+        """value -1..1 (stick up / left negative, as on the device)."""
+        self.axes[axis] = int(round(max(-1.0, min(1.0, value)) * gamepad.AXIS_MAX))
+        return self._emit(self.axes[axis], gamepad.AXIS, axis)
+
+    def unplug(self) -> None:
+        """Close the pty: for the host the gamepad is gone (out of range, cable pulled)."""
+        self._stop.set()
+        with self._lock:
+            if self.unplugged:
+                return
+            self.unplugged = True
+            for fd in (self.master, self.slave):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    close = unplug
+
+
 class Emulators:
     """Both devices over one emulated car; ``flags`` are the script flags to pass."""
 
@@ -470,13 +559,16 @@ class Emulators:
         self.car = EmulatedCar(env_cfg, seed)
         self.vesc = VescEmulator(self.car, layout=layout, seed=seed)
         self.ust = UstEmulator(self.car, port=lidar_port, chunk=chunk, seed=seed)
+        self.gamepad = EmulatedGamepad()
 
     @property
     def flags(self) -> list[str]:
         return ["--real-car.port", self.vesc.port, "--real-car.lidar-host", self.ust.host,
-                "--real-car.lidar-port", str(self.ust.port)]
+                "--real-car.lidar-port", str(self.ust.port), "--real-car.gamepad",
+                self.gamepad.port]
 
     def close(self) -> None:
+        self.gamepad.unplug()
         self.ust.kill()
         self.vesc.unplug()
         self.car.close()
@@ -497,9 +589,36 @@ class EmulateArgs:
     values_layout: int = 74
     """GET_VALUES layout: 74 bytes (firmware 5.03+) or 73 (3.60-5.02)"""
     status_every: float = 5.0
-    """seconds between status lines (0 = none)"""
+    """seconds between status lines (0 = none; a line on every motor state change anyway)"""
     env: EnvConfig = field(default_factory=EnvConfig)
     """the simulated arena and car that drive the emulated devices"""
+
+
+def status(emu: Emulators, why: str) -> str:
+    x, y, _, v, yaw, _, _ = emu.car.sim.state
+    pad = "/".join(f"button {b}" for b in sorted(emu.gamepad.held)) or "nothing"
+    return (f"{why}: motor {emu.car.motor.upper()}, car x {x:+.2f} y {y:+.2f} yaw {yaw:+.2f} "
+            f"v {v:+.2f} m/s, {len(emu.vesc.log)} VESC commands, gamepad holds {pad}")
+
+
+def gamepad_keys(emu: Emulators, deadman: int, takeover: int) -> None:
+    """Lines typed into the emulator drive its gamepad: d (deadman), t (takeover), u (unplug)."""
+    for line in sys.stdin:
+        key = line.strip().lower()
+        if emu.gamepad.unplugged:
+            print("the gamepad is unplugged", flush=True)
+        elif key in ("d", "t"):
+            button = deadman if key == "d" else takeover
+            (emu.gamepad.release if button in emu.gamepad.held else emu.gamepad.press)(button)
+            print(status(emu, f"gamepad button {button} "
+                              f"{'held' if button in emu.gamepad.held else 'released'}"),
+                  flush=True)
+        elif key == "u":
+            emu.gamepad.unplug()
+            print("gamepad unplugged", flush=True)
+        elif key:
+            print("keys: d (toggle the deadman), t (toggle the takeover), u (unplug the "
+                  "gamepad), each + Enter", flush=True)
 
 
 def main() -> None:
@@ -507,30 +626,41 @@ def main() -> None:
 
     import tyro
 
-    args = tyro.cli(EmulateArgs, description="Emulated VESC (pty) and UST-20LX (TCP) for "
-                                             "a dry run of --real")
+    args = tyro.cli(EmulateArgs, prog="python -m hardware.emulate",
+                    description="Emulated VESC (pty), UST-20LX (TCP) and gamepad (pty) for a "
+                                "dry run of --real")
     if args.values_layout not in (73, 74):
         sys.exit(f"error: --values-layout must be 73 or 74, got {args.values_layout}")
+    if args.status_every < 0:
+        sys.exit(f"error: --status-every must be >= 0, got {args.status_every}")
     try:
         emu = Emulators(args.env.validate(), args.seed, args.lidar_port, args.values_layout)
     except (ValueError, OSError) as e:
         sys.exit(f"error: {e}")
+
     def on_term(signum, frame):
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
-    print(f"emulated VESC on {emu.vesc.port}, emulated UST-20LX on {emu.ust.host}:{emu.ust.port}")
+    print(f"emulated VESC on {emu.vesc.port}, emulated UST-20LX on {emu.ust.host}:{emu.ust.port}"
+          f", emulated gamepad on {emu.gamepad.port}")
     print("flags: " + " ".join(emu.flags))
-    print(f"dry run: python sac.py --real {' '.join(emu.flags)}", flush=True)
+    print(f"dry run: python sac.py --real {' '.join(emu.flags)}")
+    print("gamepad: type d + Enter to hold / release the deadman (button 5), t the takeover "
+          "(button 4), u to unplug it", flush=True)
+    threading.Thread(target=gamepad_keys, args=(emu, 5, 4), name="emu-keys",
+                     daemon=True).start()
     try:
+        motor, last = emu.car.motor, time.monotonic()
         while True:
-            time.sleep(args.status_every or 3600)
-            if args.status_every:
-                x, y, _, v, yaw, _, _ = emu.car.sim.state
-                n = len(emu.vesc.log)
-                motor = "TIMEOUT (coasting)" if emu.car.timed_out else emu.car.mode
-                print(f"car x {x:+.2f} y {y:+.2f} yaw {yaw:+.2f} v {v:+.2f} m/s, "
-                      f"{n} VESC commands, motor {motor}", flush=True)
+            time.sleep(PERIOD)
+            now = time.monotonic()
+            if emu.car.motor != motor:  # brake, drive, coast: visible at once
+                motor = emu.car.motor
+                print(status(emu, "motor changed"), flush=True)
+            elif args.status_every and now - last >= args.status_every:
+                last = now
+                print(status(emu, "status"), flush=True)
     except KeyboardInterrupt:
         pass
     finally:

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import traceback
 import tty
@@ -20,12 +21,14 @@ from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PERIOD = 0.02
+DEADMAN, TAKEOVER = 5, 4  # the F1TENTH buttons, the defaults
 
 
 def config(emu, **kw):
     # staleness and pause limits of 500 ms instead of 100: the machine running the tests is
     # shared and often saturated, and the emulators run in the test's own process
     kw = {"scan_timeout": 0.5, "sensor_timeout": 0.5, "pause_periods": 25, **kw}
+    kw = {"gamepad": emu.gamepad.port, **kw}
     return envs.RealCarConfig(port=emu.vesc.port, lidar_host="127.0.0.1",
                               lidar_port=emu.ust.port, **kw)
 
@@ -34,6 +37,7 @@ def config(emu, **kw):
 def rig(request):
     kw = getattr(request, "param", {})
     emu = Emulators(layout=kw.pop("layout", 74))
+    emu.gamepad.press(DEADMAN)  # the operator holds the deadman
     car = envs.real.make_real_car(config(emu, **kw), envs.EnvConfig())
     yield emu, car
     car.close()
@@ -187,6 +191,7 @@ def _drive_until_fault(car, steps=100):
 ])
 def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, text, limits):
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     car = envs.real.make_real_car(config(emu, imu_frozen_ticks=10, stop_timeout=0.3, **limits),
                                   envs.EnvConfig())
     try:
@@ -216,6 +221,7 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
 
 def test_an_unplugged_vesc_is_a_lost_device():
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     car = envs.real.make_real_car(config(emu), envs.EnvConfig())
     try:
         car.start(0)
@@ -302,7 +308,7 @@ DRIVER = textwrap.dedent("""
     import sys, time
     import envs
     cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
-                             scan_timeout=0.5, sensor_timeout=0.5)
+                             gamepad=sys.argv[4], scan_timeout=0.5, sensor_timeout=0.5)
     car = envs.real.make_real_car(cfg, envs.EnvConfig())
     car.start(0)
     print("driving", flush=True)
@@ -320,11 +326,13 @@ DRIVER = textwrap.dedent("""
 @pytest.mark.parametrize("how", ["sigterm", "sigint", "raise"])
 def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     try:
         script = tmp_path / "driver.py"
         script.write_text(DRIVER)
         proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
-                                 how], cwd=tmp_path, env={**os.environ, "PYTHONPATH": ROOT},
+                                 how, emu.gamepad.port], cwd=tmp_path,
+                                env={**os.environ, "PYTHONPATH": ROOT},
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert proc.stdout.readline().strip() == "driving"
         time.sleep(0.4)
@@ -398,7 +406,8 @@ FROZEN = textwrap.dedent("""
     import envs
     from hardware import vesc
     cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
-                             scan_timeout=0.5, sensor_timeout=0.5, pause_periods=10)
+                             gamepad=sys.argv[4], scan_timeout=0.5, sensor_timeout=0.5,
+                             pause_periods=10)
     car = envs.real.make_real_car(cfg, envs.EnvConfig())
     where = sys.argv[3]
 
@@ -438,11 +447,13 @@ FROZEN = textwrap.dedent("""
                                    "external"])
 def test_a_frozen_process_does_not_drive_on(where, tmp_path):
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     try:
         script = tmp_path / "frozen.py"
         script.write_text(FROZEN)
         proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
-                                 where], cwd=tmp_path, env={**os.environ, "PYTHONPATH": ROOT},
+                                 where, emu.gamepad.port], cwd=tmp_path,
+                                env={**os.environ, "PYTHONPATH": ROOT},
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert proc.stdout.readline().strip() == "driving", proc.stderr.read()
         if where == "external":  # at whatever point of a step it happens to be
@@ -543,3 +554,133 @@ def test_a_held_reading_ends_the_episode_truncated_not_as_a_collision():
     _, info = env.reset()  # resume, the held reset step, resume again, then drive out
     assert car.calls == ["hold", "resume", "resume"] and info["reset_steps"] > 1
     assert not env.collision
+
+
+# --- the deadman gamepad ---
+def test_joystick_event_codec_known_bytes():
+    from hardware import gamepad
+    # struct js_event on a little-endian machine: u32 time, s16 value, u8 type, u8 number
+    assert gamepad.encode_event(1000, 1, gamepad.BUTTON, 5) == bytes.fromhex("e803000001000105")
+    assert gamepad.encode_event(7, -32767, gamepad.AXIS, 1) == bytes.fromhex("0700000001800201")
+    data = bytes.fromhex("e803000001008105") + bytes.fromhex("0700000001800201") + b"\x01\x02"
+    events, rest = gamepad.decode_events(data)
+    # the INIT flag (0x80) is stripped; an incomplete event is left for the next read
+    assert events == [(1000, 1, gamepad.BUTTON, 5), (7, -32767, gamepad.AXIS, 1)]
+    assert rest == b"\x01\x02"
+
+
+@pytest.fixture
+def sent(rig):
+    """When the host sent each VESC command (id), by wrapping the serial port's send."""
+    from hardware import vesc
+    emu, car = rig
+    log, send = [], car.vesc.send
+
+    def logged_send(data):
+        t = time.monotonic()
+        send(data)
+        log.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
+
+    car.vesc.send = logged_send
+    return log
+
+
+def test_releasing_the_deadman_brakes_within_a_period_and_ends_the_episode(rig, sent):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    latencies = []
+    for _ in range(5):
+        for _ in range(10):
+            r = car.step(1.0, 0.0)
+            assert not r.held
+        t = emu.gamepad.release(DEADMAN)  # the learner is somewhere inside its next step
+        deadline = time.monotonic() + 2
+        while not [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]:
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        latencies.append(min(x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t) - t)
+        r = car.step(1.0, 0.0)  # the command of this step never goes out
+        assert r.held == f"the deadman (button {DEADMAN}) was released"
+        assert not [x for x, c in sent if c == vesc.SET_RPM and x > t]
+        waiting = threading.Thread(target=car.resume)
+        waiting.start()
+        time.sleep(0.2)
+        assert waiting.is_alive()  # resume waits for the deadman, the car braked meanwhile
+        assert np.diff([x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]).max() < 0.1
+        emu.gamepad.press(DEADMAN)
+        waiting.join(timeout=2)
+        assert not waiting.is_alive()
+    print(f"deadman released -> brake sent after {1e3 * min(latencies):.1f}-"
+          f"{1e3 * max(latencies):.1f} ms")
+    assert np.median(latencies) < PERIOD and max(latencies) < 2 * PERIOD
+    assert car.step(1.0, 0.0).held == ""  # drives again
+
+
+def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    emu.gamepad.move(1, -0.5)        # left stick half up: 1 m/s forward
+    emu.gamepad.move(3, -0.5)        # right stick half left: 0.17 rad, left
+    t = emu.gamepad.press(TAKEOVER)
+    deadline = time.monotonic() + 2
+    while car.info()["interventions"] == 0:  # the gamepad's thread has read the press
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    r = car.step(3.0, 0.0)           # the learner's command is dropped
+    assert r.held == f"takeover: the operator drives (button {TAKEOVER})"
+    time.sleep(0.3)
+    manual = [e for e in emu.vesc.commands({"SET_RPM", "SET_SERVO_POS"}) if e[0] > t]
+    rpm = [v for _, name, v in manual if name == "SET_RPM"]
+    servo = [v for _, name, v in manual if name == "SET_SERVO_POS"]
+    assert len(rpm) >= 5 and set(rpm) == {4614}  # every period, from the watchdog thread
+    assert set(servo) == {round(-1.2135 * 0.17 + 0.5304, 3)}
+    emu.gamepad.move(1, -1.0)        # full stick, 2 m/s ...
+    car.cfg.manual_speed = 5.0       # ... or more: clamped like every command (3 m/s)
+    time.sleep(0.1)
+    assert emu.vesc.commands({"SET_RPM"})[-1][2] == round(3.0 * 4614)
+    info = car.info()
+    assert info["interventions"] == 1 and info["manual_steps"] >= 15
+    waiting = threading.Thread(target=car.resume)
+    waiting.start()
+    time.sleep(0.1)
+    assert waiting.is_alive()        # the learner waits while the operator drives
+    t = emu.gamepad.release(TAKEOVER)
+    time.sleep(0.1)
+    assert brakes_after(emu, t)      # letting go of the sticks' button brakes
+    waiting.join(timeout=2)
+    assert not waiting.is_alive()    # the deadman is still held: the learner goes on
+    assert not car.step(1.0, 0.0).held and car.info()["interventions"] == 1
+
+
+def test_a_gamepad_that_disappears_stops_the_car(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(10):
+        car.step(1.0, 0.0)
+    t = time.monotonic()
+    emu.gamepad.unplug()
+    err, took = _drive_until_fault(car)
+    assert isinstance(err, DeviceLost) and "gamepad" in str(err) and took < 0.5, str(err)
+    time.sleep(0.3)
+    assert brakes_after(emu, t) and emu.car.speed == pytest.approx(0.0, abs=0.05)
+
+
+def test_no_gamepad_is_a_clear_error_unless_the_deadman_is_turned_off(tmp_path, capsys):
+    emu = Emulators()
+    try:
+        with pytest.raises(RealCarUnavailable, match="cannot open the gamepad .*js9.* "
+                                                     "--real-car.no-deadman"):
+            envs.real.make_real_car(config(emu, gamepad=str(tmp_path / "js9")), None)
+        car = envs.real.make_real_car(config(emu, deadman=False), None)
+        try:
+            assert "--real-car.no-deadman: no deadman gamepad" in capsys.readouterr().out
+            car.start(0)
+            assert not car.step(1.0, 0.0).held  # a bench run drives without a gamepad
+        finally:
+            car.close()
+    finally:
+        emu.close()

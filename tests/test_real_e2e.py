@@ -1,6 +1,8 @@
-"""End to end: the scripts' ``--real`` path against the emulated VESC (pty) and UST-20LX (TCP),
-in real time: a full mppi.py episode, a short sac.py run, and a LiDAR killed / the serial
-device unplugged mid-run (the car stops, the last checkpoint stays, one clear message)."""
+"""End to end: the scripts' ``--real`` path against the emulated VESC (pty), UST-20LX (TCP) and
+gamepad (pty), in real time: a full mppi.py episode, a short sac.py run, the deadman released
+and a takeover mid-run (the episode ends truncated, logged), and a LiDAR killed / the serial
+device or the gamepad unplugged mid-run (the car stops, the last checkpoint stays, one clear
+message)."""
 import os
 import queue
 import subprocess
@@ -21,9 +23,13 @@ SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
             "--learning-starts", "20", "--buffer-size", "2000"]
 
 
+DEADMAN, TAKEOVER = 5, 4
+
+
 @pytest.fixture
 def emu():
     e = Emulators()
+    e.gamepad.press(DEADMAN)  # the operator holds the deadman
     yield e
     e.close()
 
@@ -74,7 +80,7 @@ def test_sac_short_run_on_the_emulated_car(emu, tmp_path):
     assert_stopped(emu)
 
 
-@pytest.mark.parametrize("loss", ["kill_lidar", "unplug_vesc"])
+@pytest.mark.parametrize("loss", ["kill_lidar", "unplug_vesc", "unplug_gamepad"])
 def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp_path, loss):
     if not os.path.exists(os.path.join(ROOT, "sac.py")):
         pytest.skip("sac.py not written yet")
@@ -89,19 +95,21 @@ def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp
     time.sleep(0.3)  # mid-episode 2
     moving = abs(emu.car.speed)
     t = time.monotonic()
-    emu.ust.kill() if loss == "kill_lidar" else emu.vesc.unplug()
+    {"kill_lidar": emu.ust.kill, "unplug_vesc": emu.vesc.unplug,
+     "unplug_gamepad": emu.gamepad.unplug}[loss]()
     proc.wait(timeout=60)
     err = proc.stderr.read()
     assert proc.returncode == 1, err[-2000:]
     assert "Traceback" not in err, err[-2000:]
     msg = err.strip().splitlines()[-1]
     assert "lost the car" in msg and "car stopped" in msg and "--resume" in msg, msg
-    assert ("LiDAR" if loss == "kill_lidar" else "VESC") in msg, msg
+    assert {"kill_lidar": "LiDAR", "unplug_vesc": "VESC", "unplug_gamepad": "gamepad"}[loss] \
+        in msg, msg
     (run,) = os.listdir(tmp_path / "runs")
     assert os.path.exists(tmp_path / "runs" / run / "checkpoint.pt")
-    if loss == "kill_lidar":  # the VESC is still there: it was braked at once
+    if loss != "unplug_vesc":  # the VESC is still there: it was braked at once
         brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
-        print(f"LiDAR killed at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
+        print(f"{loss} at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
         assert brakes[0] - t < 2 * 0.02  # on the broken connection, not on a stale scan
         assert_stopped(emu)
 
@@ -149,31 +157,106 @@ def test_sigterm_saves_and_stops_the_car_like_a_first_ctrl_c(emu, tmp_path):
     assert_stopped(emu)
 
 
+def wait_line(lines, start, proc, timeout=60):
+    """The next line that starts with ``start`` (the lines before it are skipped)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        line = lines.get(timeout=max(1.0, deadline - time.monotonic()))
+        assert line is not None, proc.stderr.read()[-2000:]
+        if line.startswith(start):
+            return line
+
+
+def test_deadman_release_and_takeover_end_episodes_truncated_and_are_logged(emu, tmp_path):
+    from script_runs import scalars
+    proc = launch("mppi.py", emu, ["--total-episodes", "40", "--env.max-episode-steps", "100"],
+                  tmp_path)
+    lines = lines_of(proc.stdout)
+
+    def during_an_episode(act, undo, reason):
+        """mppi.py prints an episode's line after the reset that follows it: acting right after
+        a line lands in the next episode, unless that one ends first (a quick collision on a
+        loaded machine), when the act lands in the reset-free reset; then try again."""
+        for _ in range(5):
+            wait_line(lines, "episode ", proc)
+            t = act()
+            assert reason in wait_line(lines, "car braked", proc)
+            wait_line(lines, "waiting for the deadman", proc)
+            brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
+            assert brakes and brakes[0] - t < 2 * 0.02  # at once, from the gamepad's thread
+            undo()
+            line = wait_line(lines, "episode ", proc)
+            if "(held: " in line:
+                assert line.rstrip().endswith(f"(held: {reason})"), line
+                return
+        raise AssertionError(f"never landed inside an episode: {line}")
+
+    def release():
+        t = emu.gamepad.release(DEADMAN)
+        time.sleep(0.3)
+        assert abs(emu.car.speed) < 0.06  # held still while the deadman is up
+        return t
+
+    during_an_episode(release, lambda: emu.gamepad.press(DEADMAN),
+                      "the deadman (button 5) was released")
+    takeovers = []
+
+    def take_over():
+        emu.gamepad.move(1, -0.25)  # 0.5 m/s by hand
+        takeovers.append(emu.gamepad.press(TAKEOVER))
+        return takeovers[-1]
+
+    def hand_back():
+        time.sleep(0.5)
+        manual = [v for x, _, v in emu.vesc.commands({"SET_RPM"}) if x > takeovers[-1] + 0.1]
+        assert len(manual) >= 10 and set(manual) == {round(0.5 * 4614)}  # the sticks drive
+        emu.gamepad.release(TAKEOVER)
+
+    during_an_episode(take_over, hand_back, "takeover: the operator drives (button 4)")
+    wait_line(lines, "episode ", proc)
+    proc.terminate()
+    proc.wait(timeout=60)
+    (run,) = os.listdir(tmp_path / "runs")
+    interventions = scalars(str(tmp_path / "runs" / run), "charts/interventions")
+    manual_steps = scalars(str(tmp_path / "runs" / run), "charts/manual_steps")
+    assert interventions[0][1] == 0 and interventions[-1][1] == len(takeovers)
+    assert manual_steps[-1][1] >= 20 * len(takeovers)
+    assert_stopped(emu)
+
+
 def test_the_emulator_command_prints_the_flags_and_serves_a_car(tmp_path):
     import envs
+    usage = subprocess.run([sys.executable, "-m", "hardware.emulate", "--help"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert usage.stdout.startswith("usage: python -m hardware.emulate "), usage.stdout[:200]
+    assert ROOT not in usage.stdout  # no absolute path
     proc = subprocess.Popen([sys.executable, "-m", "hardware.emulate", "--lidar-port", "0",
                              "--status-every", "0"], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
     try:
         lines = lines_of(proc.stdout)
-        while True:
-            line = lines.get(timeout=30)
-            assert line is not None, proc.stderr.read()
-            if line.startswith("flags: "):
-                flags = line.split()[1:]
-                break
+        flags = wait_line(lines, "flags: ", proc).split()[1:]
         opts = dict(zip(flags[::2], flags[1::2]))
-        assert set(opts) == {"--real-car.port", "--real-car.lidar-host", "--real-car.lidar-port"}
+        assert set(opts) == {"--real-car.port", "--real-car.lidar-host", "--real-car.lidar-port",
+                             "--real-car.gamepad"}
+        proc.stdin.write("d\n")  # hold the deadman, as an operator would type
+        proc.stdin.flush()
+        assert "button 5 held" in wait_line(lines, "gamepad button", proc)
         car = envs.real.make_real_car(envs.RealCarConfig(
             port=opts["--real-car.port"], lidar_host=opts["--real-car.lidar-host"],
-            lidar_port=int(opts["--real-car.lidar-port"]), scan_timeout=0.5,
-            sensor_timeout=0.5), envs.EnvConfig())
+            lidar_port=int(opts["--real-car.lidar-port"]), gamepad=opts["--real-car.gamepad"],
+            scan_timeout=0.5, sensor_timeout=0.5), envs.EnvConfig())
         try:
             car.start(0)
+            assert "motor BRAKE" in wait_line(lines, "motor changed", proc)  # the watchdog
             speeds = [car.step(1.0, 0.0).speed for _ in range(25)]
             assert speeds[-1] > 0.5
+            assert "motor RPM" in wait_line(lines, "motor changed", proc)
         finally:
             car.close()
+        # what the README's "check that the motor braked" looks at
+        assert "motor BRAKE" in wait_line(lines, "motor changed", proc)
     finally:
         proc.terminate()  # SIGTERM: the emulator exits cleanly
         assert proc.wait(timeout=10) == 0
