@@ -57,7 +57,9 @@ class Args:
     save_model: bool = True
     """write runs/{run_name}/checkpoint.pt after every episode"""
     resume: str | None = None
-    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers)"""
+    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers);
+    its settings, except the budget, the machine and the devices (--real-car.*), which follow
+    the command line (a note names any other flag given)"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's policy deterministically (no learning) and exit"""
     eval_episodes: int = 10
@@ -476,10 +478,10 @@ def main() -> None:
         ckpt = None
         if args.resume:
             ckpt = load_checkpoint(args.resume, device)
-            # the run's own settings come from the checkpoint; only these follow the command line
-            keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
-                                                   "capture_video", "resume")}
-            args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            # the run's own settings come from the checkpoint; only these and the devices
+            # (--real-car.*) follow the command line
+            keep = ("total_episodes", "threads", "cuda", "save_model", "capture_video", "resume")
+            args = envs.real.resume_settings(dataclass_from(Args, ckpt["args"]), args, keep)
             check_dims(ckpt, args, args.resume)
             if ckpt["episode"] >= args.total_episodes:
                 raise ValueError(f"{args.resume} already holds {ckpt['episode']} episodes; raise "

@@ -58,7 +58,8 @@ class Args:
     resume: str | None = None
     """continue the run of this checkpoint (same run folder, counters, buffer); the run's
     settings come from the checkpoint, only --total-episodes, --threads, --cuda,
-    --capture-video and --save-model/--no-save-model are taken from the command line"""
+    --capture-video, --save-model/--no-save-model and the devices (--real-car.*) are taken
+    from the command line (a note names any other flag given)"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's policy deterministically (no noise, no learning) and exit"""
     eval_episodes: int = 10
@@ -314,10 +315,9 @@ def main() -> None:
     args = tyro.cli(Args)
     ckpt = check_args(args)
     evaluating = args.eval_checkpoint is not None
-    if args.resume:  # the run's own settings; the budget and the machine from the command line
-        args = dataclasses.replace(ckpt["args"], total_episodes=args.total_episodes,
-                                   threads=args.threads, cuda=args.cuda, save_model=args.save_model,
-                                   capture_video=args.capture_video, resume=args.resume)
+    if args.resume:  # the run's own settings; the budget, the machine, the devices from the command line
+        args = envs.real.resume_settings(ckpt["args"], args, ("total_episodes", "threads", "cuda",
+                                                              "save_model", "capture_video", "resume"))
     if evaluating:  # the policy as trained (its size, full or residual action); the env, the
         # car and the seed from the command line (e.g. evaluate on another --env.mu)
         if args.residual != ckpt["args"].residual:

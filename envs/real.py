@@ -7,13 +7,15 @@ scripts turn into one clear line. Defaults are the F1TENTH stack's.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import sys
 from dataclasses import dataclass, fields
 
 from hardware import CarFault, DeviceLost, RealCarUnavailable, SensorFault
 
 __all__ = ["RealCarConfig", "RealCarUnavailable", "CarFault", "DeviceLost", "SensorFault",
-           "make_real_car"]
+           "make_real_car", "resume_settings"]
 
 
 @dataclass
@@ -180,3 +182,54 @@ def make_real_car(cfg: RealCarConfig | None, env_cfg=None):
     car = RealCar(cfg)
     car.connect()
     return car
+
+
+def resume_settings(saved, cli, keep, argv: list[str] | None = None):
+    """The settings of a resumed run (a script's ``Args``): the checkpoint's (``saved``), except
+    the fields named in ``keep`` and every ``--real-car.*`` flag given on the command line,
+    which come from the command line (``cli``): the devices are today's (a VESC that came back
+    as /dev/ttyACM1, a restarted emulator on another port). Any other flag given whose value
+    the checkpoint overrides gets a one-line note naming it."""
+    given = _given_flags(sys.argv[1:] if argv is None else argv)
+    devices = {f.name: getattr(cli.real_car, f.name) for f in fields(cli.real_car)
+               if f"real-car.{_flag(f.name)}" in given}
+    out = dataclasses.replace(saved, **{k: getattr(cli, k) for k in keep},
+                              real_car=dataclasses.replace(saved.real_car, **devices))
+    for name, value in _flat(cli):
+        if _flag(name) not in given or name in keep or name.startswith("real_car."):
+            continue
+        kept = _flat_get(out, name)
+        if kept != value:
+            print(f"note: --{_flag(name)} {value} is ignored on --resume: the run keeps "
+                  f"{kept} from its checkpoint", flush=True)
+    return out
+
+
+def _given_flags(argv: list[str]) -> set[str]:
+    """The flags on a command line, as tyro spells them (--env.max-episode-steps), without
+    values; a --no-X boolean counts as X given."""
+    out = set()
+    for token in argv:
+        if token.startswith("--") and len(token) > 2:
+            name = token[2:].split("=", 1)[0].replace("_", "-")
+            head, _, last = name.rpartition(".")
+            out.add(name)
+            if last.startswith("no-"):
+                out.add(f"{head}.{last[3:]}" if head else last[3:])
+    return out
+
+
+def _flat(obj, prefix: str = ""):
+    """(dotted field name, value) of a dataclass, nested dataclasses flattened."""
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            yield from _flat(v, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", v
+
+
+def _flat_get(obj, name: str):
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj

@@ -684,3 +684,38 @@ def test_no_gamepad_is_a_clear_error_unless_the_deadman_is_turned_off(tmp_path, 
             car.close()
     finally:
         emu.close()
+
+
+def test_resume_takes_the_devices_from_the_command_line_and_notes_what_it_ignores(capsys):
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Args:  # the shape of the scripts' Args
+        seed: int = 1
+        total_episodes: int = 200
+        save_model: bool = True
+        env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
+        real_car: envs.RealCarConfig = field(default_factory=envs.RealCarConfig)
+
+    saved = Args(seed=3, total_episodes=10, env=envs.EnvConfig(mu=0.8),
+                 real_car=envs.RealCarConfig(port="/dev/ttyACM0", lidar_port=10940,
+                                             speed_limit=2.5))
+    argv = ["--resume", "ck.pt", "--total-episodes", "20", "--real-car.port", "/dev/ttyACM1",
+            "--real_car.lidar-port=10941", "--real-car.no-deadman", "--seed", "4",
+            "--env.mu", "0.8", "--env.max-episode-steps=300", "--no-save-model"]
+    cli = Args(seed=4, total_episodes=20, save_model=False,
+               env=envs.EnvConfig(mu=0.8, max_episode_steps=300),
+               real_car=envs.RealCarConfig(port="/dev/ttyACM1", lidar_port=10941,
+                                           deadman=False))
+    out = envs.real.resume_settings(saved, cli, ("total_episodes",), argv)
+    assert out.total_episodes == 20 and out.seed == 3 and out.env == saved.env
+    car = out.real_car  # the devices given, the rest of the car as saved
+    assert (car.port, car.lidar_port, car.deadman) == ("/dev/ttyACM1", 10941, False)
+    assert car.speed_limit == 2.5 and car.lidar_host == "192.168.0.10"
+    notes = capsys.readouterr().out.splitlines()
+    # one line per flag given whose value the checkpoint overrides (--env.mu is the same)
+    assert notes == [
+        "note: --seed 4 is ignored on --resume: the run keeps 3 from its checkpoint",
+        "note: --save-model False is ignored on --resume: the run keeps True from its checkpoint",
+        "note: --env.max-episode-steps 300 is ignored on --resume: the run keeps 500 from its "
+        "checkpoint"]

@@ -114,6 +114,34 @@ def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp
         assert_stopped(emu)
 
 
+def test_resume_on_another_day_takes_the_devices_from_the_command_line(emu, tmp_path):
+    if not os.path.exists(os.path.join(ROOT, "sac.py")):
+        pytest.skip("sac.py not written yet")
+    proc = launch("sac.py", emu, ["--total-episodes", "1", "--env.max-episode-steps", "20",
+                                  *SAC_TINY], tmp_path)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-2000:]
+    (run,) = os.listdir(tmp_path / "runs")
+    ckpt = str(tmp_path / "runs" / run / "checkpoint.pt")
+    # the next day: the emulator restarted, so every device is somewhere else
+    other = Emulators()
+    try:
+        other.gamepad.press(DEADMAN)
+        assert other.vesc.port != emu.vesc.port and other.ust.port != emu.ust.port
+        emu.close()
+        proc = launch("sac.py", other, ["--resume", ckpt, "--total-episodes", "2",
+                                        "--seed", "9"], tmp_path)
+        out, err = proc.communicate(timeout=180)
+        assert proc.returncode == 0, err[-2000:]
+        assert "note: --seed 9 is ignored on --resume: the run keeps 1 from its checkpoint" \
+            in out, out
+        assert "episode 2/2" in out and "done: 2 episodes" in out
+        assert len(other.vesc.commands({"SET_RPM"})) >= 10  # it drove the new devices
+        assert_stopped(other)
+    finally:
+        other.close()
+
+
 def wait_for_episode(proc, k, timeout=120):
     lines, deadline = lines_of(proc.stdout), time.monotonic() + timeout
     while True:
