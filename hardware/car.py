@@ -160,8 +160,8 @@ class RealCar:
 
     def step(self, speed: float, steering: float) -> Reading:
         """Send the (clamped) command now, return the reading at the next 20 ms tick. After a
-        pause of the loop the command is dropped instead, and the (fresh) reading is marked
-        ``held``: the episode ends."""
+        pause of the loop, with the deadman released or during a takeover, the command is
+        dropped instead and the (fresh) reading is marked ``held``: the episode ends."""
         self._raise_fault()
         gap = time.monotonic() - self._tick
         if gap > self._pause_limit:  # stopped between steps: the command is stale
@@ -295,10 +295,10 @@ class RealCar:
 
     def _manual_drive(self) -> bool:
         """The watchdog's turn while the takeover button is held: the sticks' command, clamped
-        (None of the learner's). False when the sticks do not drive."""
+        like the learner's. False when the sticks do not drive."""
         pad, c = self.gamepad, self.cfg
-        if not self._manual or pad is None or pad.error is not None:
-            return False
+        if not self._manual or self._closed or pad is None or pad.error is not None:
+            return False  # closing: brake, whatever the sticks say
         cmd = self._clamp(-c.manual_speed * pad.axis(c.speed_axis),
                           -c.manual_steering * pad.axis(c.steering_axis))
         erpm, servo, steering = cmd

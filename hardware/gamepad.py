@@ -54,7 +54,8 @@ class Gamepad:
             # O_NOCTTY: a pty must not become our controlling terminal (its close would SIGHUP us)
             self._fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
         except OSError as e:
-            raise RealCarUnavailable(f"cannot open the gamepad {self.path} ({e.strerror})") from None
+            raise RealCarUnavailable(f"cannot open the gamepad {self.path} "
+                                     f"({e.strerror})") from None
         self._thread = threading.Thread(target=self._read_loop, name="gamepad-reader",
                                         daemon=True)
         self._thread.start()
