@@ -57,7 +57,9 @@ class Args:
     save_model: bool = True
     """write runs/{run_name}/checkpoint.pt after every episode"""
     resume: str | None = None
-    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers)"""
+    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers);
+    its settings, except the budget, the machine and the devices (--real-car.*), which follow
+    the command line (a note names any other flag given)"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's policy deterministically (no learning) and exit"""
     eval_episodes: int = 10
@@ -476,10 +478,10 @@ def main() -> None:
         ckpt = None
         if args.resume:
             ckpt = load_checkpoint(args.resume, device)
-            # the run's own settings come from the checkpoint; only these follow the command line
-            keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
-                                                   "capture_video", "resume")}
-            args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            # the run's own settings come from the checkpoint; only these and the devices
+            # (--real-car.*) follow the command line
+            keep = ("total_episodes", "threads", "cuda", "save_model", "capture_video", "resume")
+            args = envs.real.resume_settings(dataclass_from(Args, ckpt["args"]), args, keep)
             check_dims(ckpt, args, args.resume)
             if ckpt["episode"] >= args.total_episodes:
                 raise ValueError(f"{args.resume} already holds {ckpt['episode']} episodes; raise "
@@ -620,12 +622,16 @@ def main() -> None:
                 writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
+                if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                    writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                    writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
                 if "episode_path" in info:
                     np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
                 left = (args.total_episodes - episode) * np.mean(ep_lengths) / max(sps, 1e-9)
                 print(f"episode {episode}/{args.total_episodes} return {e['return']:.2f} "
                       f"length {length} collisions {collisions} SPS {sps:.0f} "
-                      f"ETA {left / 60:.1f} min", flush=True)
+                      f"ETA {left / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
+                      flush=True)
                 ep[i] = None
                 if episode >= args.total_episodes:
                     checkpoint()

@@ -58,7 +58,8 @@ class Args:
     resume: str | None = None
     """continue the run of this checkpoint (same run folder, counters, buffer); the run's
     settings come from the checkpoint, only --total-episodes, --threads, --cuda,
-    --capture-video and --save-model/--no-save-model are taken from the command line"""
+    --capture-video, --save-model/--no-save-model and the devices (--real-car.*) are taken
+    from the command line (a note names any other flag given)"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's policy deterministically (no noise, no learning) and exit"""
     eval_episodes: int = 10
@@ -314,10 +315,9 @@ def main() -> None:
     args = tyro.cli(Args)
     ckpt = check_args(args)
     evaluating = args.eval_checkpoint is not None
-    if args.resume:  # the run's own settings; the budget and the machine from the command line
-        args = dataclasses.replace(ckpt["args"], total_episodes=args.total_episodes,
-                                   threads=args.threads, cuda=args.cuda, save_model=args.save_model,
-                                   capture_video=args.capture_video, resume=args.resume)
+    if args.resume:  # the run's own settings; the budget, the machine, the devices from the command line
+        args = envs.real.resume_settings(ckpt["args"], args, ("total_episodes", "threads", "cuda",
+                                                              "save_model", "capture_video", "resume"))
     if evaluating:  # the policy as trained (its size, full or residual action); the env, the
         # car and the seed from the command line (e.g. evaluate on another --env.mu)
         if args.residual != ckpt["args"].residual:
@@ -527,6 +527,9 @@ def main() -> None:
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
+            if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
             if reset_steps is not None:
                 writer.add_scalar("charts/reset_steps", reset_steps, global_step)
             if done_updates > 0:
@@ -541,7 +544,8 @@ def main() -> None:
             eta = elapsed / (episode - start_episode) * (args.total_episodes - episode)
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {eta / 60:.1f} min", flush=True)
+                  f"ETA {eta / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
+                  flush=True)
     except KeyboardInterrupt:  # the second Ctrl-C
         stop["why"] = "interrupted twice (not saved after the last checkpoint)"
     except envs.RealCarUnavailable as e:  # the first reset, or anywhere outside a step

@@ -86,7 +86,9 @@ class Args:
     save_model: bool = True
     """write runs/{run_name}/checkpoint.pt after every episode"""
     resume: str | None = None
-    """continue the run of this checkpoint (same run folder, counters, replay buffer)"""
+    """continue the run of this checkpoint (same run folder, counters, replay buffer); its
+    settings, except the budget, the machine and the devices (--real-car.*), which follow the
+    command line (a note names any other flag given)"""
     eval_checkpoint: str | None = None
     """evaluate this checkpoint's planner deterministically (no noise, no learning) and exit"""
     eval_episodes: int = 10
@@ -913,10 +915,11 @@ def main() -> None:
         ckpt = None
         if args.resume:
             ckpt = load_checkpoint(args.resume, device)
-            # the run's own settings come from the checkpoint; only these follow the command line
-            keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
-                                                   "capture_video", "resume", "plan_deadline_ms")}
-            args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
+            # the run's own settings come from the checkpoint; only these and the devices
+            # (--real-car.*) follow the command line
+            keep = ("total_episodes", "threads", "cuda", "save_model", "capture_video", "resume",
+                    "plan_deadline_ms")
+            args = envs.real.resume_settings(dataclass_from(Args, ckpt["args"]), args, keep)
             resolve(args)  # a --real run keeps its default deadline
             check_dims(ckpt, args, args.resume)
             if ckpt["episode"] >= args.total_episodes:
@@ -1023,6 +1026,9 @@ def main() -> None:
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
             writer.add_scalar("charts/updates", updates, global_step)
+            if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
+                writer.add_scalar("charts/interventions", info["interventions"], global_step)
+                writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
             stats.log(writer, global_step, misses)
             if metrics:  # means over this episode's updates (one host sync)
                 means = torch.stack([torch.stack(list(m.values())) for m in metrics]).mean(0)
@@ -1034,7 +1040,8 @@ def main() -> None:
             plan = f" plan {np.median(stats.ms):.0f} ms" if stats.ms else ""
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {length} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {left / 60:.1f} min{plan}", flush=True)
+                  f"ETA {left / 60:.1f} min{plan}" + (f" (held: {info['held']})" if info.get("held") else ""),
+                  flush=True)
             if episode < args.total_episodes and not stop.requested:
                 obs, info = env.reset()
                 writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)

@@ -12,32 +12,22 @@ One control step, as ``step(a)`` runs it:
     I_{t+1} = indicator(scan_{t+1}); a_base_{t+1} = base_policy(reading_{t+1})
     r = w_v v_{t+1} - w_c |v_{t+1}| I_{t+1}                  (Eq. 2, on the state reached)
     terminated = I_{t+1}; truncated = 500 steps reached
+A reading marked ``held`` (the real car stopped itself: a paused process, the deadman released,
+a takeover) ends the episode as truncated, never as a collision: the action was not applied.
 """
 from __future__ import annotations
 
 import warnings
 from collections import deque
-from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import gymnasium as gym
 import numpy as np
 
+from hardware.types import Reading  # re-exported: envs.mdp.Reading, envs.Reading
 from mppi import SCAN_ANGLES
 
 from .config import EnvConfig
-
-
-@dataclass
-class Reading:
-    """What the car senses at one control tick, in the real car's units."""
-    speed: float      # wheel speed, m/s (negative when reversing)
-    steering: float   # steering angle, rad (left positive)
-    yaw_rate: float   # IMU, rad/s (counter-clockwise positive)
-    accel_x: float    # IMU longitudinal acceleration, m/s^2
-    accel_y: float    # IMU lateral acceleration, m/s^2 (left positive)
-    scan: np.ndarray  # (1081,) ranges, m, beam i at (i - 540) * 0.25 deg; NaN = no return
-    stamp: float      # s
 
 
 class Car(Protocol):
@@ -174,6 +164,8 @@ class ResetFreeEnv(gym.Env):
                         break
                     self._drive(self.base_action)
                     reset_steps += 1
+                    if self.reading.held:  # the car stopped itself: wait to drive, go on
+                        self._observe(self.car.resume())
                     clear = clear + 1 if self.restartable() else 0
         self.episode_steps = 0
         self.episode_path = []
@@ -203,12 +195,14 @@ class ResetFreeEnv(gym.Env):
         # Eq. (2) on the state reached: speed reward minus the collision penalty
         reward = self.cfg.w_v * v - self.cfg.w_c * abs(v) * float(self.collision)
         self.episode_steps += 1
-        terminated = self.collision
-        truncated = (not terminated) and self.episode_steps >= self.cfg.max_episode_steps
+        held = self.reading.held
+        terminated = self.collision and not held
+        truncated = bool(held) or (not terminated
+                                   and self.episode_steps >= self.cfg.max_episode_steps)
         info = {"collision": self.collision, "speed": v, "base_action": base.copy(),
                 "applied_action": np.asarray(applied, dtype=np.float64).copy(),
                 "override": override, "nonfinite_actions": self.nonfinite_actions,
-                "next_base_action": self.base_action.copy(), **self.car.info()}
+                "next_base_action": self.base_action.copy(), "held": held, **self.car.info()}
         if "pose" in info:
             self.episode_path.append(info["pose"])
         if terminated or truncated:

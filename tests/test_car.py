@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import traceback
 import tty
@@ -20,12 +21,14 @@ from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PERIOD = 0.02
+DEADMAN, TAKEOVER = 5, 4  # the F1TENTH buttons, the defaults
 
 
 def config(emu, **kw):
-    # staleness limits of 500 ms instead of 100: the machine running the tests is shared and
-    # often saturated, and the emulators run in the test's own process
-    kw = {"scan_timeout": 0.5, "sensor_timeout": 0.5, **kw}
+    # staleness and pause limits of 500 ms instead of 100: the machine running the tests is
+    # shared and often saturated, and the emulators run in the test's own process
+    kw = {"scan_timeout": 0.5, "sensor_timeout": 0.5, "pause_periods": 25, **kw}
+    kw = {"gamepad": emu.gamepad.port, **kw}
     return envs.RealCarConfig(port=emu.vesc.port, lidar_host="127.0.0.1",
                               lidar_port=emu.ust.port, **kw)
 
@@ -34,6 +37,7 @@ def config(emu, **kw):
 def rig(request):
     kw = getattr(request, "param", {})
     emu = Emulators(layout=kw.pop("layout", 74))
+    emu.gamepad.press(DEADMAN)  # the operator holds the deadman
     car = envs.real.make_real_car(config(emu, **kw), envs.EnvConfig())
     yield emu, car
     car.close()
@@ -187,6 +191,7 @@ def _drive_until_fault(car, steps=100):
 ])
 def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, text, limits):
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     car = envs.real.make_real_car(config(emu, imu_frozen_ticks=10, stop_timeout=0.3, **limits),
                                   envs.EnvConfig())
     try:
@@ -216,6 +221,7 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
 
 def test_an_unplugged_vesc_is_a_lost_device():
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     car = envs.real.make_real_car(config(emu), envs.EnvConfig())
     try:
         car.start(0)
@@ -302,7 +308,7 @@ DRIVER = textwrap.dedent("""
     import sys, time
     import envs
     cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
-                             scan_timeout=0.5, sensor_timeout=0.5)
+                             gamepad=sys.argv[4], scan_timeout=0.5, sensor_timeout=0.5)
     car = envs.real.make_real_car(cfg, envs.EnvConfig())
     car.start(0)
     print("driving", flush=True)
@@ -320,11 +326,13 @@ DRIVER = textwrap.dedent("""
 @pytest.mark.parametrize("how", ["sigterm", "sigint", "raise"])
 def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
     emu = Emulators()
+    emu.gamepad.press(DEADMAN)
     try:
         script = tmp_path / "driver.py"
         script.write_text(DRIVER)
         proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
-                                 how], cwd=tmp_path, env={**os.environ, "PYTHONPATH": ROOT},
+                                 how, emu.gamepad.port], cwd=tmp_path,
+                                env={**os.environ, "PYTHONPATH": ROOT},
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert proc.stdout.readline().strip() == "driving"
         time.sleep(0.4)
@@ -348,3 +356,366 @@ def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
         assert abs(emu.car.speed) < 0.06
     finally:
         emu.close()
+
+
+def test_the_drivers_do_not_import_the_env_layer():
+    # hardware/ sits below envs/: importing every driver must load no envs module
+    code = ("import sys, hardware.car, hardware.vesc, hardware.hokuyo, hardware.types; "
+            "print(sorted(m for m in sys.modules if m == 'envs' or m.startswith('envs.')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    assert envs.Reading is envs.mdp.Reading is __import__("hardware.types").types.Reading
+
+
+def test_the_lidar_client_ages_scans_by_the_sensor_timestamp():
+    client = hokuyo_client()
+    # scans every 25 ms, arriving 2-4 ms after they were taken (sensor clock = host - 100 s)
+    for k in range(10):
+        taken = client._taken((k * 25) % (1 << 24), 100.0 + k * 0.025 + 0.002 + 0.002 * (k % 2))
+    # the least delay (2 ms) is the clock offset, plus the drift allowance since (27 us)
+    assert taken == pytest.approx(100.0 + 9 * 0.025 + 0.002 + 0.027e-3, abs=1e-9)
+    # the process was stopped 4.5 s: the 180 scans taken meanwhile are read within 50 ms
+    # after it resumes, and are as old as their stamps say, not as fresh as their arrival
+    last = 100.0 + 9 * 0.025
+    ages = []
+    for k in range(10, 190):
+        stamp = k * 25
+        arrival = last + 4.5 + (k - 10) * 0.05 / 180
+        ages.append(arrival - client._taken(stamp, arrival))
+    # truly 4.475 s old (taken 25 ms after the last prompt one, read 4.5 s after it), less the
+    # 2 ms least delay inside the offset, the 27 us allowance before and the 1000 ppm drift
+    # allowance over the 4.496 s since the last arrival
+    assert ages[0] == pytest.approx(4.475 - 0.002 - 0.027e-3 - 4.496e-3, abs=1e-9)
+    assert ages[0] > ages[-1] > 0.03  # even the newest queued one is no live scan
+    # the 24-bit millisecond counter wraps: no jump in the host times
+    client._clock = None
+    t1 = client._taken((1 << 24) - 10, 50.0)
+    t2 = client._taken(15, 50.025)
+    assert t2 - t1 == pytest.approx(0.025, abs=1e-9)
+
+
+def hokuyo_client():
+    from hardware import hokuyo
+    return hokuyo.HokuyoClient("127.0.0.1", 1)
+
+
+FROZEN = textwrap.dedent("""
+    import os, signal, sys, time, warnings
+    import envs
+    from hardware import vesc
+    cfg = envs.RealCarConfig(port=sys.argv[1], lidar_host="127.0.0.1", lidar_port=int(sys.argv[2]),
+                             gamepad=sys.argv[4], scan_timeout=0.5, sensor_timeout=0.5,
+                             pause_periods=10)
+    car = envs.real.make_real_car(cfg, envs.EnvConfig())
+    where = sys.argv[3]
+
+    stopped = []
+
+    def stop_here():  # once
+        if not stopped:
+            stopped.append(print("stopping", flush=True))
+            os.kill(os.getpid(), signal.SIGSTOP)
+
+    if where == "before_write":  # the command is computed, the process stops before the send
+        clamp = car._clamp
+        car._clamp = lambda *a: (stop_here() if car.ticks == 30 else None, clamp(*a))[1]
+    elif where == "in_write":  # stops between the last clock check and the write
+        send = car.vesc.send
+        car.vesc.send = lambda d: (stop_here() if car.ticks == 30 and vesc.set_rpm(6921) in d
+                                   else None, send(d))[1]
+    elif where == "waiting":  # the command went out; stops while waiting for the tick
+        wait = car.vesc.wait
+        car.vesc.wait = lambda *a: (stop_here() if car.ticks == 30 else None, wait(*a))[1]
+    car.start(0)
+    print("driving", flush=True)
+    warnings.simplefilter("ignore")
+    for k in range(2000):
+        r = car.step(1.5, 0.0)
+        if r.held:
+            age = time.monotonic() - car.lidar.latest()[1]
+            print(f"held {r.speed:.3f} {age:.3f} {car.pauses} {r.held}", flush=True)
+            break
+        if where == "between" and car.ticks == 30:
+            stop_here()
+    car.close()
+""")
+
+
+@pytest.mark.parametrize("where", ["between", "before_write", "in_write", "waiting",
+                                   "external"])
+def test_a_frozen_process_does_not_drive_on(where, tmp_path):
+    emu = Emulators()
+    emu.gamepad.press(DEADMAN)
+    try:
+        script = tmp_path / "frozen.py"
+        script.write_text(FROZEN)
+        proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
+                                 where, emu.gamepad.port], cwd=tmp_path,
+                                env={**os.environ, "PYTHONPATH": ROOT},
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "driving", proc.stderr.read()
+        if where == "external":  # at whatever point of a step it happens to be
+            deadline = time.monotonic() + 20
+            while emu.car.speed < 1.0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            proc.send_signal(signal.SIGSTOP)
+        else:
+            assert proc.stdout.readline().strip() == "stopping", proc.stderr.read()
+        deadline = time.monotonic() + 10
+        while _state(proc.pid) != "T":  # wait until it is really stopped
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        stopped_at = time.monotonic()
+        moving = emu.car.speed
+        time.sleep(1.5)  # past the firmware's 1 s timeout: the car coasted to a stop
+        assert emu.car.timed_out
+        t = time.monotonic()
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        held = out.split("held ", 1)[1].split()
+        speed, age, pauses = float(held[0]), float(held[1]), int(held[2])
+        assert "the control loop paused for" in out and pauses == 1, out
+        rpm_after = [e for e in emu.vesc.commands({"SET_RPM"}) if e[0] > t]
+        if where == "in_write":  # the one write under way goes out, and a brake right after
+            assert len(rpm_after) <= 1
+            if rpm_after:
+                after = [e for e in emu.vesc.commands() if e[0] >= rpm_after[0][0]]
+                nxt = next(e for e in after if e[1] in ("SET_RPM", "SET_CURRENT_BRAKE"))
+                assert nxt[1] == "SET_CURRENT_BRAKE" or len(after) > 1
+                brake = next(e for e in after if e[1] == "SET_CURRENT_BRAKE")
+                assert brake[0] - rpm_after[0][0] < 0.05
+        else:  # nothing computed before the freeze reaches the motor after it
+            assert rpm_after == [], rpm_after
+        assert brakes_after(emu, t)
+        # the reading that ended the episode is from after the freeze: the car stands still
+        # (it was moving before) and its scan is live, not one of those queued meanwhile
+        assert moving > 0.5 and abs(speed) < 0.05 and age < 0.3, (moving, speed, age)
+        print(f"{where}: stopped {t - stopped_at:.2f} s, first brake after SIGCONT "
+              f"{1e3 * (brakes_after(emu, t)[0] - t):.1f} ms, scan age {1e3 * age:.0f} ms")
+    finally:
+        emu.close()
+
+
+def _state(pid):
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0]
+
+
+class HeldAt:
+    """The simulated car, but the reading of chosen steps says the car stopped itself."""
+
+    def __init__(self, held_steps):
+        self.sim = envs.SimCar(envs.EnvConfig(lidar_noise=0.0))
+        self.held_steps, self.steps, self.calls = set(held_steps), 0, []
+
+    def start(self, seed):
+        return self.sim.start(seed)
+
+    def step(self, speed, steering):
+        self.steps += 1
+        r = self.sim.step(speed, steering)
+        if self.steps in self.held_steps:
+            r.held = "the deadman was released"
+        return r
+
+    def hold(self):
+        self.calls.append("hold")
+        self.sim.hold()
+
+    def resume(self):
+        self.calls.append("resume")
+        return self.sim.resume()
+
+    def close(self):
+        self.sim.close()
+
+    def info(self):
+        return self.sim.info()
+
+
+def test_a_held_reading_ends_the_episode_truncated_not_as_a_collision():
+    cfg = envs.EnvConfig(lidar_noise=0.0)
+    probe = envs.mdp.ResetFreeEnv(HeldAt(()), cfg, envs.base_policy(cfg), envs.indicator(cfg))
+    probe.reset(seed=0)
+    hit = next(k for k in range(1, 500) if probe.step(np.array([3.0, 0.0]))[2])
+    # the same run, but the step that hits the wall, and the first step of the reset after it,
+    # say the car stopped itself
+    car = HeldAt({hit, hit + 1})
+    env = envs.mdp.ResetFreeEnv(car, cfg, envs.base_policy(cfg), envs.indicator(cfg))
+    env.reset(seed=0)
+    for k in range(1, hit + 1):
+        _, _, terminated, truncated, info = env.step(np.array([3.0, 0.0]))
+        assert not terminated and (truncated == (k == hit))
+    assert env.collision and info["held"] == "the deadman was released"
+    assert car.calls == ["hold"]
+    _, info = env.reset()  # resume, the held reset step, resume again, then drive out
+    assert car.calls == ["hold", "resume", "resume"] and info["reset_steps"] > 1
+    assert not env.collision
+
+
+# --- the deadman gamepad ---
+def test_joystick_event_codec_known_bytes():
+    from hardware import gamepad
+    # struct js_event on a little-endian machine: u32 time, s16 value, u8 type, u8 number
+    assert gamepad.encode_event(1000, 1, gamepad.BUTTON, 5) == bytes.fromhex("e803000001000105")
+    assert gamepad.encode_event(7, -32767, gamepad.AXIS, 1) == bytes.fromhex("0700000001800201")
+    data = bytes.fromhex("e803000001008105") + bytes.fromhex("0700000001800201") + b"\x01\x02"
+    events, rest = gamepad.decode_events(data)
+    # the INIT flag (0x80) is stripped; an incomplete event is left for the next read
+    assert events == [(1000, 1, gamepad.BUTTON, 5), (7, -32767, gamepad.AXIS, 1)]
+    assert rest == b"\x01\x02"
+
+
+@pytest.fixture
+def sent(rig):
+    """When the host sent each VESC command (id), by wrapping the serial port's send."""
+    from hardware import vesc
+    emu, car = rig
+    log, send = [], car.vesc.send
+
+    def logged_send(data):
+        t = time.monotonic()
+        send(data)
+        log.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
+
+    car.vesc.send = logged_send
+    return log
+
+
+def test_releasing_the_deadman_brakes_within_a_period_and_ends_the_episode(rig, sent):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    latencies = []
+    for _ in range(5):
+        for _ in range(10):
+            r = car.step(1.0, 0.0)
+            assert not r.held
+        t = emu.gamepad.release(DEADMAN)  # the learner is somewhere inside its next step
+        deadline = time.monotonic() + 2
+        while not [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]:
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        latencies.append(min(x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t) - t)
+        r = car.step(1.0, 0.0)  # the command of this step never goes out
+        assert r.held == f"the deadman (button {DEADMAN}) was released"
+        assert not [x for x, c in sent if c == vesc.SET_RPM and x > t]
+        waiting = threading.Thread(target=car.resume)
+        waiting.start()
+        time.sleep(0.2)
+        assert waiting.is_alive()  # resume waits for the deadman, the car braked meanwhile
+        assert np.diff([x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]).max() < 0.1
+        emu.gamepad.press(DEADMAN)
+        waiting.join(timeout=2)
+        assert not waiting.is_alive()
+    print(f"deadman released -> brake sent after {1e3 * min(latencies):.1f}-"
+          f"{1e3 * max(latencies):.1f} ms")
+    assert np.median(latencies) < PERIOD and max(latencies) < 2 * PERIOD
+    assert car.step(1.0, 0.0).held == ""  # drives again
+
+
+def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    emu.gamepad.move(1, -0.5)        # left stick half up: 1 m/s forward
+    emu.gamepad.move(3, -0.5)        # right stick half left: 0.17 rad, left
+    t = emu.gamepad.press(TAKEOVER)
+    deadline = time.monotonic() + 2
+    while car.info()["interventions"] == 0:  # the gamepad's thread has read the press
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    r = car.step(3.0, 0.0)           # the learner's command is dropped
+    assert r.held == f"takeover: the operator drives (button {TAKEOVER})"
+    time.sleep(0.3)
+    manual = [e for e in emu.vesc.commands({"SET_RPM", "SET_SERVO_POS"}) if e[0] > t]
+    rpm = [v for _, name, v in manual if name == "SET_RPM"]
+    servo = [v for _, name, v in manual if name == "SET_SERVO_POS"]
+    assert len(rpm) >= 5 and set(rpm) == {4614}  # every period, from the watchdog thread
+    assert set(servo) == {round(-1.2135 * 0.17 + 0.5304, 3)}
+    emu.gamepad.move(1, -1.0)        # full stick, 2 m/s ...
+    car.cfg.manual_speed = 5.0       # ... or more: clamped like every command (3 m/s)
+    time.sleep(0.1)
+    assert emu.vesc.commands({"SET_RPM"})[-1][2] == round(3.0 * 4614)
+    info = car.info()
+    assert info["interventions"] == 1 and info["manual_steps"] >= 15
+    waiting = threading.Thread(target=car.resume)
+    waiting.start()
+    time.sleep(0.1)
+    assert waiting.is_alive()        # the learner waits while the operator drives
+    t = emu.gamepad.release(TAKEOVER)
+    time.sleep(0.1)
+    assert brakes_after(emu, t)      # letting go of the sticks' button brakes
+    waiting.join(timeout=2)
+    assert not waiting.is_alive()    # the deadman is still held: the learner goes on
+    assert not car.step(1.0, 0.0).held and car.info()["interventions"] == 1
+
+
+def test_a_gamepad_that_disappears_stops_the_car(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(10):
+        car.step(1.0, 0.0)
+    t = time.monotonic()
+    emu.gamepad.unplug()
+    err, took = _drive_until_fault(car)
+    assert isinstance(err, DeviceLost) and "gamepad" in str(err) and took < 0.5, str(err)
+    time.sleep(0.3)
+    assert brakes_after(emu, t) and emu.car.speed == pytest.approx(0.0, abs=0.05)
+
+
+def test_no_gamepad_is_a_clear_error_unless_the_deadman_is_turned_off(tmp_path, capsys):
+    emu = Emulators()
+    try:
+        with pytest.raises(RealCarUnavailable, match="cannot open the gamepad .*js9.* "
+                                                     "--real-car.no-deadman"):
+            envs.real.make_real_car(config(emu, gamepad=str(tmp_path / "js9")), None)
+        car = envs.real.make_real_car(config(emu, deadman=False), None)
+        try:
+            assert "--real-car.no-deadman: no deadman gamepad" in capsys.readouterr().out
+            car.start(0)
+            assert not car.step(1.0, 0.0).held  # a bench run drives without a gamepad
+        finally:
+            car.close()
+    finally:
+        emu.close()
+
+
+def test_resume_takes_the_devices_from_the_command_line_and_notes_what_it_ignores(capsys):
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Args:  # the shape of the scripts' Args
+        seed: int = 1
+        total_episodes: int = 200
+        save_model: bool = True
+        env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
+        real_car: envs.RealCarConfig = field(default_factory=envs.RealCarConfig)
+
+    saved = Args(seed=3, total_episodes=10, env=envs.EnvConfig(mu=0.8),
+                 real_car=envs.RealCarConfig(port="/dev/ttyACM0", lidar_port=10940,
+                                             speed_limit=2.5))
+    argv = ["--resume", "ck.pt", "--total-episodes", "20", "--real-car.port", "/dev/ttyACM1",
+            "--real_car.lidar-port=10941", "--real-car.no-deadman", "--seed", "4",
+            "--env.mu", "0.8", "--env.max-episode-steps=300", "--no-save-model"]
+    cli = Args(seed=4, total_episodes=20, save_model=False,
+               env=envs.EnvConfig(mu=0.8, max_episode_steps=300),
+               real_car=envs.RealCarConfig(port="/dev/ttyACM1", lidar_port=10941,
+                                           deadman=False))
+    out = envs.real.resume_settings(saved, cli, ("total_episodes",), argv)
+    assert out.total_episodes == 20 and out.seed == 3 and out.env == saved.env
+    car = out.real_car  # the devices given, the rest of the car as saved
+    assert (car.port, car.lidar_port, car.deadman) == ("/dev/ttyACM1", 10941, False)
+    assert car.speed_limit == 2.5 and car.lidar_host == "192.168.0.10"
+    notes = capsys.readouterr().out.splitlines()
+    # one line per flag given whose value the checkpoint overrides (--env.mu is the same)
+    assert notes == [
+        "note: --seed 4 is ignored on --resume: the run keeps 3 from its checkpoint",
+        "note: --save-model False is ignored on --resume: the run keeps True from its checkpoint",
+        "note: --env.max-episode-steps 300 is ignored on --resume: the run keeps 500 from its "
+        "checkpoint"]
