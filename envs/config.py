@@ -13,6 +13,9 @@ class EnvConfig:
     """L: control steps of history in the state (Eq. 1)"""
     num_beams: int = 18
     """LiDAR ranges kept in the state, picked uniformly from the full scan"""
+    range_max: float = 6.0
+    """LiDAR ranges in the state are normalised over [0, range_max] m and clipped; no return
+    counts as range_max (the default arena's diameter, the farthest wall the car can see)"""
     max_episode_steps: int = 500
     """an episode is truncated after this many control steps (10 s at 20 ms)"""
     w_v: float = 1.0
@@ -46,8 +49,9 @@ class EnvConfig:
     # --- the simulated car and arena (ignored by the real car) ---
     mu: float = 0.25
     """tyre-road friction coefficient (the paper's slippery floor)"""
-    wall_radius: float = 1.5
-    """radius of the circular wall, m"""
+    wall_radius: float = 3.0
+    """radius of the circular wall, m (calibrated from the MPPI baseline alone:
+    tools/calibrate.py and the README's criterion)"""
     inner_radius: float = 0.0
     """radius of an inner wall for a ring track, m (0 = none)"""
     lidar_noise: float = 0.01
@@ -76,7 +80,8 @@ class EnvConfig:
         """Refuse settings that make no sense, naming the field."""
         positive = ["history", "num_beams", "max_episode_steps", "speed_max", "steer_max",
                     "restart_clear_steps", "max_reset_steps", "base_temperature",
-                    "base_samples", "mu", "wall_radius", "lidar_max_range", "residual_scale"]
+                    "base_samples", "mu", "wall_radius", "lidar_max_range", "residual_scale",
+                    "range_max"]
         non_negative = ["w_v", "w_c", "collision_margin", "inner_radius", "lidar_noise",
                         "restart_free_distance", "restart_free_angle",
                         "imu_noise", "obs_delay", "action_delay"]

@@ -60,7 +60,6 @@ class BasePolicy(Protocol):
 SPEED_BOUNDS = (-3.0, 4.0)       # m/s
 YAW_RATE_BOUNDS = (-8.0, 8.0)    # rad/s (3 m/s on a 0.4 m radius)
 ACCEL_BOUNDS = (-20.0, 20.0)     # m/s^2 (~2 g; wall impacts saturate)
-RANGE_BOUNDS = (0.0, 5.0)        # m (the arena is 3 m across; no return -> 5 m)
 
 
 def downsample_indices(num_beams: int, scan_beams: int = 1081) -> np.ndarray:
@@ -96,9 +95,9 @@ class ResetFreeEnv(gym.Env):
         self.observation_space = gym.spaces.Box(0.0, 1.0, (cfg.history * self.step_dim,),
                                                 np.float32)
         lo = [SPEED_BOUNDS[0], YAW_RATE_BOUNDS[0], ACCEL_BOUNDS[0], ACCEL_BOUNDS[0],
-              -cfg.steer_max] + [RANGE_BOUNDS[0]] * cfg.num_beams + list(self.cmd_low)
+              -cfg.steer_max] + [0.0] * cfg.num_beams + list(self.cmd_low)
         hi = [SPEED_BOUNDS[1], YAW_RATE_BOUNDS[1], ACCEL_BOUNDS[1], ACCEL_BOUNDS[1],
-              cfg.steer_max] + [RANGE_BOUNDS[1]] * cfg.num_beams + list(self.cmd_high)
+              cfg.steer_max] + [cfg.range_max] * cfg.num_beams + list(self.cmd_high)
         self._lo, self._scale = np.array(lo), 1.0 / (np.array(hi) - np.array(lo))
         self._started = False
         self.nonfinite_actions = 0
@@ -112,7 +111,7 @@ class ResetFreeEnv(gym.Env):
         self.base_action = np.clip(np.asarray(self.base_policy(reading), dtype=np.float64),
                                    self.cmd_low, self.cmd_high)
         d = reading.scan[self.beams]
-        d = np.where(np.isfinite(d), d, RANGE_BOUNDS[1])  # no return: far away
+        d = np.where(np.isfinite(d), d, self.cfg.range_max)  # no return: far away
         raw = np.concatenate(([reading.speed, reading.yaw_rate, reading.accel_x,
                                reading.accel_y, reading.steering], d, self.base_action))
         self.history.append(np.clip((raw - self._lo) * self._scale, 0.0, 1.0))

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import envs
 from hardware import DeviceLost, RealCarUnavailable, hokuyo
 from hardware.emulate import EmulatedCar, UstEmulator
 
@@ -120,7 +121,8 @@ def test_client_streams_scans_and_quits(ust):
     scan, t, seq = client.latest()
     assert scan.shape == (1081,) and time.monotonic() - t < 0.1
     assert 15 <= seq - seq0 <= 25  # 40 Hz
-    assert np.nanmin(scan) > 0.5 and np.nanmax(scan) < 2.5  # inside the 1.5 m wall
+    wall = envs.EnvConfig().wall_radius  # the car starts mid-way between centre and wall
+    assert np.nanmin(scan) > 0.4 * wall and np.nanmax(scan) < 2 * wall  # inside the wall
     client.close()
     time.sleep(0.05)
     assert list(ust.commands)[:4] == [b"QT", b"PP", b"BM", b"MD0000108001000"]

@@ -9,7 +9,7 @@ import pytest
 
 import envs
 from envs import EnvConfig
-from envs.mdp import RANGE_BOUNDS, SPEED_BOUNDS, downsample_indices
+from envs.mdp import SPEED_BOUNDS, downsample_indices
 
 
 class StandIn:
@@ -63,7 +63,7 @@ def test_observation_entries_are_the_normalised_readings():
     assert last[0] == pytest.approx((r.speed - lo) / (hi - lo), abs=1e-6)
     assert last[4] == pytest.approx((r.steering + 0.4189) / (2 * 0.4189), abs=1e-6)
     d = r.scan[downsample_indices(18)]
-    assert last[5:23] == pytest.approx(np.clip(d / RANGE_BOUNDS[1], 0, 1), abs=1e-6)
+    assert last[5:23] == pytest.approx(np.clip(d / EnvConfig().range_max, 0, 1), abs=1e-6)
     assert last[23] == pytest.approx((1.5 + 1.0) / 4.0) and last[24] == pytest.approx(0.5 - 0.2 / 0.8378, abs=1e-6)
     # the history holds the previous steps in order (oldest first)
     assert obs[25] != obs[50] or obs[0] != obs[25]

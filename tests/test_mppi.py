@@ -258,6 +258,25 @@ def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
     assert max(steps) < 1000  # 20 s
 
 
+def test_on_the_default_track_the_baseline_laps_and_only_sometimes_collides():
+    """The calibrated arena's point (README): the baseline at temperature 0.1 drives whole
+    500-step episodes at speed and still touches the wall now and then."""
+    cfg = envs.EnvConfig()
+    env = envs.make(cfg)
+    planner = mppi.baseline_planner(cfg, seed=2)
+    env.reset(seed=2)
+    episodes = []
+    for _ in range(16):
+        episodes.append(mppi.drive_episode(env, planner))
+        _, info = env.reset()
+        assert not info["reset_timeout"]
+    laps = [e for e in episodes if not e["collision"]]
+    assert all(e["length"] == cfg.max_episode_steps for e in laps)
+    assert len(laps) >= 4 and len(laps) <= 14  # laps, and collides too
+    assert min(e["mean_speed"] for e in laps) > 2.5  # m/s: at speed, not parked
+    assert all(1.0 < e["return"] / e["length"] for e in laps)
+
+
 def test_base_policy_interface_takes_a_reading():
     env = envs.make(envs.EnvConfig())
     env.reset(seed=0)
@@ -268,7 +287,7 @@ def test_base_policy_interface_takes_a_reading():
     assert isinstance(env.unwrapped.base_policy, mppi.MPPI)
 
 
-# A state the gap runs parked in for good (python mppi.py --seed 2 with the gap flags of
+# A state the gap runs parked in for good on the old 1.5 m arena (python mppi.py --seed 2 with the gap flags of
 # tools/sweep.py: the reset after episode 37 and the 163 after it hit the 1000-step cap): at
 # rest, beside the wall and 6 degrees into it, the front right corner touching, the planner's
 # warm start standing still at full left lock. With 0.05 s reset-mode steps no sampled plan
@@ -284,7 +303,7 @@ PARKED_BESIDE_THE_WALL = (0.36645397951014247, 1.2376475004231469, 0.4189, 0.0,
 @pytest.mark.parametrize("seed", [0, 1])
 def test_reset_policy_leaves_a_parked_wall_contact_under_the_gap_delays(seed):
     cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
-                         max_reset_steps=200)
+                         max_reset_steps=200, wall_radius=1.5)  # the state is from that arena
     env = envs.make(cfg)
     env.reset(seed=seed)
     car, base = env.unwrapped.car, env.unwrapped.base_policy

@@ -227,11 +227,16 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("sweeps", nargs="+", help="sweep folders written by tools/sweep.py")
     p.add_argument("--out", default="docs/figures", help="folder for the PNGs and tables")
-    p.add_argument("--wall-radius", type=float, default=1.5, help="arena radius (--env.wall-radius)")
+    p.add_argument("--wall-radius", type=float, default=None,
+                   help="arena radius (--env.wall-radius; default: the env's default arena)")
     p.add_argument("--partial", action="store_true",
                    help="include runs without done.json (unfinished)")
     p.add_argument("--smooth", type=int, default=5, help="moving-average window of Fig. 3")
     a = p.parse_args(argv)
+    if a.wall_radius is None:
+        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        from envs.config import EnvConfig
+        a.wall_radius = EnvConfig().wall_radius
     for s in a.sweeps:
         if not os.path.isdir(s):
             sys.exit(f"error: {s} is not a folder")
