@@ -88,6 +88,11 @@ class MPPIConfig:
     (see rollout_reward)"""
     reset_hold: int = 10
     """solves that reset mode lasts after the last collision (hysteresis)"""
+    reset_until_restartable: bool = True
+    """reset mode also while the env's reset-free reset has not reached a restartable state
+    (``MPPI.recovering``, set by envs.mdp), not only in and just after a contact: a car
+    stopped nose to the wall, clear of it but closer than the restart distance, otherwise
+    creeps to and fro in normal mode until the reset's cap"""
     collision_margin: float = 0.05
     """m around the footprint that counts as a collision"""
     # the car as the planner models it (F1TENTH geometry and actuator limits)
@@ -338,6 +343,7 @@ class MPPI:
     def reset(self) -> None:
         self.mean = np.zeros((self.cfg.horizon, 2))
         self.since_collision = self.cfg.reset_hold  # solves since the last collision
+        self.recovering = False  # set by the env while its reset-free reset drives
 
     def __call__(self, reading) -> np.ndarray:
         """Base-policy interface of envs.mdp: a Reading in, an action out."""
@@ -497,7 +503,8 @@ class MPPI:
         # in collision: where the wall is (see rollout_reward)
         contact = contact_side(inside) if c.contact_rule else 0
         self.since_collision = 0 if inside.size else self.since_collision + 1
-        reset_mode = self.since_collision < c.reset_hold
+        reset_mode = (self.since_collision < c.reset_hold
+                      or (self.recovering and c.reset_until_restartable))
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
         # laid out (T, 2, K) as the rollout wants them
         K, T, f32 = c.num_samples, c.horizon, np.float32

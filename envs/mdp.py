@@ -100,6 +100,7 @@ class ResetFreeEnv(gym.Env):
               cfg.steer_max] + [cfg.range_max] * cfg.num_beams + list(self.cmd_high)
         self._lo, self._scale = np.array(lo), 1.0 / (np.array(hi) - np.array(lo))
         self._started = False
+        self._resetting = False
         self.nonfinite_actions = 0
         self.path: deque = deque(maxlen=250)
 
@@ -108,6 +109,11 @@ class ResetFreeEnv(gym.Env):
         """Push one reading into the history: its features, I(d) and the base action."""
         self.reading = reading
         self.collision = bool(self.indicator(reading.scan))
+        if self._resetting and hasattr(self.base_policy, "recovering"):
+            # the reset policy plans as one until the state is restartable, not only while in
+            # contact: a car stopped nose to the wall, clear of it but too close to restart,
+            # otherwise creeps to and fro for good (mppi.MPPI.recovering)
+            self.base_policy.recovering = not self.restartable()
         self.base_action = np.clip(np.asarray(self.base_policy(reading), dtype=np.float64),
                                    self.cmd_low, self.cmd_high)
         d = reading.scan[self.beams]
@@ -151,6 +157,7 @@ class ResetFreeEnv(gym.Env):
         else:
             # reset-free: the base policy drives until the state is restartable
             self.history.pop()  # replaced by a fresh reading taken after the pause
+            self._resetting = True
             self._observe(self.car.resume())
             if not self.restartable():  # a truncated episode in open space goes straight on
                 clear = 0
@@ -166,6 +173,10 @@ class ResetFreeEnv(gym.Env):
                     if self.reading.held:  # the car stopped itself: wait to drive, go on
                         self._observe(self.car.resume())
                     clear = clear + 1 if self.restartable() else 0
+        if self._resetting:
+            self._resetting = False
+            if hasattr(self.base_policy, "recovering"):
+                self.base_policy.recovering = False
         self.episode_steps = 0
         self.episode_path = []
         info = {"reset_steps": reset_steps, "reset_timeout": timeout,

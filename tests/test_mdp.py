@@ -148,7 +148,8 @@ def test_seeded_reset_restarts_from_the_initial_pose_and_reseeds():
     for _ in range(30):
         env.step(np.array([2.0, 0.3]))
     o2, i2 = env.reset(seed=7)
-    assert np.array_equal(o1, o2) and i1["pose"] == i2["pose"] == (0.0, -0.75, 0.0)
+    mid_track = -EnvConfig().wall_radius / 2  # mid-way between the centre and the wall
+    assert np.array_equal(o1, o2) and i1["pose"] == i2["pose"] == (0.0, mid_track, 0.0)
     assert base.seeds == [7, 7]
 
 
