@@ -2,6 +2,7 @@
 
     env = envs.make(envs.EnvConfig(), residual=True)        # simulated car
     env = envs.make(cfg, real=True, real_car=RealCarConfig(...))   # the physical car
+    envs.log_ticks(env, "runs/<run>")       # every tick to runs/<run>/ticks-NNN.mcap
 
 The simulator is also registered with gymnasium as ``ResetFreeRacing-v0``.
 """
@@ -16,12 +17,13 @@ from .config import EnvConfig
 from .mdp import Reading, ResetFreeEnv
 from .real import RealCarConfig, RealCarUnavailable
 from .sim import SimCar
+from .ticklog import attach as log_ticks
 
 SIM_ID = "ResetFreeRacing-v0"
 REAL_ID = "ResetFreeRacingReal-v0"
 
 __all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
-           "SimCar", "make", "base_policy", "env_id", "hparams_table", "record_video"]
+           "SimCar", "make", "base_policy", "log_ticks", "env_id", "hparams_table", "record_video"]
 
 
 def env_id(real: bool = False) -> str:

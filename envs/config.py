@@ -60,6 +60,9 @@ class EnvConfig:
     """sim-to-real gap: readings arrive this many control steps late"""
     action_delay: int = 0
     """sim-to-real gap: commands take effect this many control steps late"""
+    cornering_stiffness: float = 1.0
+    """sim-to-real gap: scale of both axles' cornering stiffness (C_Sf, C_Sr); with the linear
+    tyres only mu x this scale matters (tools/replay_fit.py fits them to a run log)"""
     tyre_model: str = "linear"
     """'linear' (F1TENTH-Gym) or 'saturating' (lateral force limited by mu * normal load)"""
     pause_brake: bool = False
@@ -69,7 +72,8 @@ class EnvConfig:
         """Refuse settings that make no sense, naming the field."""
         positive = ["history", "num_beams", "max_episode_steps", "speed_max", "steer_max",
                     "restart_clear_steps", "max_reset_steps", "base_temperature",
-                    "base_samples", "mu", "wall_radius", "lidar_max_range", "residual_scale"]
+                    "base_samples", "mu", "cornering_stiffness", "wall_radius",
+                    "lidar_max_range", "residual_scale"]
         non_negative = ["w_v", "w_c", "collision_margin", "inner_radius", "lidar_noise",
                         "restart_free_distance", "restart_free_angle",
                         "imu_noise", "obs_delay", "action_delay"]

@@ -15,6 +15,7 @@ One control step, as ``step(a)`` runs it:
 """
 from __future__ import annotations
 
+import time
 import warnings
 from collections import deque
 from dataclasses import dataclass
@@ -113,6 +114,9 @@ class ResetFreeEnv(gym.Env):
         self._started = False
         self.nonfinite_actions = 0
         self.path: deque = deque(maxlen=250)
+        # the one logging hook: an envs.ticklog.TickLog (envs.log_ticks) records every tick
+        self.tick_log = None
+        self._sent = self._arrived = 0.0
 
     # --- the pieces of one tick ---
     def _observe(self, reading: Reading) -> None:
@@ -142,7 +146,16 @@ class ResetFreeEnv(gym.Env):
         return np.concatenate(self.history).astype(np.float32)
 
     def _drive(self, command: np.ndarray) -> None:
-        self._observe(self.car.step(float(command[0]), float(command[1])))
+        self._sent = time.monotonic()
+        reading = self.car.step(float(command[0]), float(command[1]))
+        self._arrived = time.monotonic()
+        self._observe(reading)
+
+    def _record(self, phase: str, **tick) -> None:
+        """Hand the reading just observed (and what led to it) to the tick log, if any."""
+        if self.tick_log is not None:
+            self.tick_log.record(phase, self.reading, self.collision, self._sent, self._arrived,
+                                 car=self.car, **tick)
 
     # --- gymnasium API ---
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -154,15 +167,20 @@ class ResetFreeEnv(gym.Env):
                 seed = int(self.np_random.integers(2**31))
             self.base_policy.seed(seed)
             reading = self.car.start(seed)
+            self._sent = self._arrived = time.monotonic()
             self.history = deque(maxlen=self.cfg.history)
             for _ in range(self.cfg.history):
                 self._observe(reading)
+            self._record("start")
             self._started = True
             self.path.clear()
         else:
             # reset-free: the base policy drives until the state is restartable
             self.history.pop()  # replaced by a fresh reading taken after the pause
-            self._observe(self.car.resume())
+            reading = self.car.resume()
+            self._sent = self._arrived = time.monotonic()
+            self._observe(reading)
+            self._record("resume")
             if not self.restartable():  # a truncated episode in open space goes straight on
                 clear = 0
                 while clear < self.cfg.restart_clear_steps:
@@ -172,11 +190,16 @@ class ResetFreeEnv(gym.Env):
                                       f"within {self.cfg.max_reset_steps} steps; starting the "
                                       f"episode anyway")
                         break
-                    self._drive(self.base_action)
+                    base = self.base_action
+                    self._drive(base)
+                    self._record("reset", applied=base, base=base)
                     reset_steps += 1
                     clear = clear + 1 if self.restartable() else 0
         self.episode_steps = 0
         self.episode_path = []
+        if self.tick_log is not None:
+            self.tick_log.event("episode_start", {"reset_steps": reset_steps,
+                                                  "reset_timeout": timeout, "seed": seed})
         info = {"reset_steps": reset_steps, "reset_timeout": timeout,
                 "collision": self.collision, "base_action": self.base_action.copy(),
                 "speed": self.reading.speed, **self.car.info()}
@@ -209,6 +232,9 @@ class ResetFreeEnv(gym.Env):
                 "applied_action": np.asarray(applied, dtype=np.float64).copy(),
                 "override": override, "nonfinite_actions": self.nonfinite_actions,
                 "next_base_action": self.base_action.copy(), **self.car.info()}
+        self._record("learner", applied=applied, base=base, learner=a, override=override,
+                     nonfinite=not np.all(np.isfinite(a)), reward=reward, terminated=terminated,
+                     truncated=truncated, episode_step=self.episode_steps, info=info)
         if "pose" in info:
             self.episode_path.append(info["pose"])
         if terminated or truncated:
@@ -225,4 +251,8 @@ class ResetFreeEnv(gym.Env):
                           list(self.path), self.collision)
 
     def close(self):
-        self.car.close()
+        try:
+            self.car.close()  # the car stops first
+        finally:
+            if self.tick_log is not None:
+                self.tick_log.close()

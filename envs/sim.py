@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -105,18 +105,18 @@ def derivatives(s, sv: float, accel: float, mu: float, saturating: bool, p: Vehi
             (p.lf * fyf - p.lr * fyr) / p.I, (fyf + fyr) / (p.m * v) - r)
 
 
-def rk4(s, sv, accel, dt, mu, saturating):
+def rk4(s, sv, accel, dt, mu, saturating, p: VehicleParams = P):
     """One classic Runge-Kutta step with the inputs held (written out: this is the hot path)."""
     f = derivatives
     h = 0.5 * dt
     x0, x1, x2, x3, x4, x5, x6 = s
-    a = f(s, sv, accel, mu, saturating)
+    a = f(s, sv, accel, mu, saturating, p)
     b = f((x0 + h * a[0], x1 + h * a[1], x2 + h * a[2], x3 + h * a[3], x4 + h * a[4],
-           x5 + h * a[5], x6 + h * a[6]), sv, accel, mu, saturating)
+           x5 + h * a[5], x6 + h * a[6]), sv, accel, mu, saturating, p)
     c = f((x0 + h * b[0], x1 + h * b[1], x2 + h * b[2], x3 + h * b[3], x4 + h * b[4],
-           x5 + h * b[5], x6 + h * b[6]), sv, accel, mu, saturating)
+           x5 + h * b[5], x6 + h * b[6]), sv, accel, mu, saturating, p)
     d = f((x0 + dt * c[0], x1 + dt * c[1], x2 + dt * c[2], x3 + dt * c[3], x4 + dt * c[4],
-           x5 + dt * c[5], x6 + dt * c[6]), sv, accel, mu, saturating)
+           x5 + dt * c[5], x6 + dt * c[6]), sv, accel, mu, saturating, p)
     w = dt / 6.0
     return (x0 + w * (a[0] + 2 * b[0] + 2 * c[0] + d[0]), x1 + w * (a[1] + 2 * b[1] + 2 * c[1] + d[1]),
             x2 + w * (a[2] + 2 * b[2] + 2 * c[2] + d[2]), x3 + w * (a[3] + 2 * b[3] + 2 * c[3] + d[3]),
@@ -171,6 +171,8 @@ class SimCar:
     def __init__(self, cfg: EnvConfig):
         self.cfg = cfg.validate()
         self.saturating = cfg.tyre_model == "saturating"
+        k = cfg.cornering_stiffness
+        self.p = P if k == 1.0 else replace(P, C_Sf=k * P.C_Sf, C_Sr=k * P.C_Sr)
         self.rng = np.random.default_rng()
         self.state = (0.0,) * 7
         self.t = 0.0
@@ -229,6 +231,23 @@ class SimCar:
     def close(self) -> None:
         pass
 
+    def place(self, speed: float, steering: float, yaw_rate: float, pending=(),
+              servo: float | None = None) -> Reading:
+        """Replay (tools/replay_fit.py): after ``start``, set the motion of a recorded reading
+        (slip angle 0: a reading has none). ``pending``: the commands, oldest first, still in
+        the action-delay queue (action_delay of them); ``servo``: the steering command the
+        servo last got (default ``steering``)."""
+        if len(pending) != self.cfg.action_delay:
+            raise ValueError(f"place: {len(pending)} pending commands for an action delay of "
+                             f"{self.cfg.action_delay}")
+        x, y, _, _, yaw, _, _ = self.state
+        self.state = (x, y, float(steering), float(speed), yaw, float(yaw_rate), 0.0)
+        self.steer_buffer = deque([float(steering if servo is None else servo)] * 2, maxlen=2)
+        self.cmd_queue = deque((float(v), float(d)) for v, d in pending)
+        reading = self._sense(0.0, 0.0)
+        self.readings = deque([reading] * self.readings.maxlen, maxlen=self.readings.maxlen)
+        return reading
+
     def info(self) -> dict:
         x, y, _, _, yaw, _, _ = self.state
         return {"pose": (x, y, yaw), "contact": self.contact}
@@ -245,7 +264,7 @@ class SimCar:
         self.steer_buffer.append(steering)
         accel, sv = pid(speed, delayed, s[3], s[2])
         sv, accel = constrain(s[2], s[3], sv, accel)
-        new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating)
+        new = rk4(s, sv, accel, PHYSICS_DT, self.cfg.mu, self.saturating, self.p)
         if not P.s_min <= new[2] <= P.s_max:  # the servo stops at its limit
             new = new[:2] + (min(max(new[2], P.s_min), P.s_max),) + new[3:]
         if new[3] < 0.5:  # kinematic regime: keep beta and yaw rate consistent with it
