@@ -552,6 +552,9 @@ def _baseline_args():
         """MPPI samples of the baseline"""
         real: bool = False
         """drive the physical car instead of the simulator"""
+        log_ticks: bool = False
+        """record every control tick to runs/{run_name}/ticks-NNN.mcap (MCAP, ROS 2 types);
+        always on with --real"""
         capture_video: bool = False
         """record videos of the simulated car (runs/{run_name}/videos)"""
         env: EnvConfig = field(default_factory=EnvConfig)
@@ -614,6 +617,8 @@ def main() -> None:
     run_name = f"{envs.env_id(args.real)}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if args.capture_video:
         env = envs.record_video(env, f"runs/{run_name}/videos")
+    if args.log_ticks or args.real:  # every tick of the run
+        envs.log_ticks(env, f"runs/{run_name}", script="mppi")
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)

@@ -52,6 +52,9 @@ class Args:
     """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
     real: bool = False
     """drive the physical car instead of the simulator"""
+    log_ticks: bool = False
+    """record every control tick to runs/{run_name}/ticks-NNN.mcap (MCAP, ROS 2 types; a resume
+    starts a new file); always on with --real"""
     capture_video: bool = False
     """record videos of the (first) simulated car (runs/{run_name}/videos)"""
     save_model: bool = True
@@ -422,6 +425,8 @@ def evaluate(args: Args, device) -> None:
     run_name = f"{ckpt['run_name']}_eval"
     if args.capture_video:
         env = envs.record_video(env, f"runs/{run_name}/videos")
+    if args.log_ticks or args.real:  # every tick, beside the run's checkpoint
+        envs.log_ticks(env, f"runs/{run_name}", script=ALGO)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
@@ -518,6 +523,10 @@ def main() -> None:
     ckpt_path = f"{run_dir}/checkpoint.pt"
     if args.capture_video:
         cars[0] = envs.record_video(cars[0], f"{run_dir}/videos")
+    if args.log_ticks or args.real:  # every tick, beside the checkpoint; one file per env
+        for i, car in enumerate(cars):
+            envs.log_ticks(car, run_dir, name="ticks" if len(cars) == 1 else f"ticks-env{i}",
+                           script=ALGO)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
     if ckpt is None:

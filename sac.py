@@ -51,6 +51,9 @@ class Args:
     """residual learning (w_b = 1, Eq. 3): the actor outputs a correction to the MPPI base action"""
     real: bool = False
     """drive the physical car instead of the simulator"""
+    log_ticks: bool = False
+    """record every control tick to runs/{run_name}/ticks-NNN.mcap (MCAP, ROS 2 types; a resume
+    starts a new file); always on with --real"""
     capture_video: bool = False
     """record videos of the simulated car (runs/{run_name}/videos)"""
     save_model: bool = True
@@ -346,6 +349,8 @@ def main() -> None:
         sys.exit(f"error: {e}")
     if args.capture_video:
         env = envs.record_video(env, f"runs/{run_name}/videos")
+    if args.log_ticks or args.real:  # every tick, beside the checkpoint
+        envs.log_ticks(env, f"runs/{run_name}", script=ALGO)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     assert (obs_dim, act_dim) == (obs_dim_of(args.env), ACT_DIM), "env sizes changed: update obs_dim_of"
     low, high = env.action_space.low, env.action_space.high

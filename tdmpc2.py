@@ -81,6 +81,9 @@ class Args:
     real: bool = False
     """drive the physical car instead of the simulator (plans with --plan-deadline-ms 15 unless
     given)"""
+    log_ticks: bool = False
+    """record every control tick to runs/{run_name}/ticks-NNN.mcap (MCAP, ROS 2 types; a resume
+    starts a new file); always on with --real"""
     capture_video: bool = False
     """record videos of the simulated car (runs/{run_name}/videos)"""
     save_model: bool = True
@@ -840,6 +843,8 @@ def evaluate(args: Args, device) -> None:
     run_name = f"{ckpt['run_name']}_eval"
     if args.capture_video:
         env = envs.record_video(env, f"runs/{run_name}/videos")
+    if args.log_ticks or args.real:  # every tick, beside the run's checkpoint
+        envs.log_ticks(env, f"runs/{run_name}", script=ALGO)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
@@ -950,6 +955,8 @@ def main() -> None:
     ckpt_path = f"{run_dir}/checkpoint.pt"
     if args.capture_video:
         env = envs.record_video(env, f"{run_dir}/videos")
+    if args.log_ticks or args.real:  # every tick, beside the checkpoint (a resume: a new file)
+        envs.log_ticks(env, run_dir, script=ALGO)
     from torch.utils.tensorboard import SummaryWriter
     # on --resume, drop events logged after the checkpoint (an episode that was not saved)
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt is not None else None)

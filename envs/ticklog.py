@@ -155,12 +155,12 @@ def encode_scan(ns: int, ranges: np.ndarray) -> bytes:
     return head + r.tobytes() + struct.pack("<I", 0)
 
 
-def next_log_path(folder: str) -> str:
-    """folder/ticks-NNN.mcap with the first free NNN: a resumed run never rewrites a log."""
+def next_log_path(folder: str, name: str = "ticks") -> str:
+    """folder/name-NNN.mcap with the first free NNN: a resumed run never rewrites a log."""
     n = 0
-    while os.path.exists(os.path.join(folder, f"ticks-{n:03d}.mcap")):
+    while os.path.exists(os.path.join(folder, f"{name}-{n:03d}.mcap")):
         n += 1
-    return os.path.join(folder, f"ticks-{n:03d}.mcap")
+    return os.path.join(folder, f"{name}-{n:03d}.mcap")
 
 
 class TickLog:
@@ -349,15 +349,15 @@ def _jsonable(obj):
     return str(obj)
 
 
-def attach(env, folder: str, **metadata) -> TickLog:
+def attach(env, folder: str, name: str = "ticks", **metadata) -> TickLog:
     """Record every tick of ``env`` (any wrapper of a ResetFreeEnv) to the next free
-    folder/ticks-NNN.mcap; the env's close finishes it. ``metadata`` goes into the file."""
+    folder/name-NNN.mcap; the env's close finishes it. ``metadata`` goes into the file."""
     base = env.unwrapped
     cfg = base.cfg
     meta = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
             "car": type(base.car).__name__, "residual": base.residual,
             "env_config": json.dumps(asdict(cfg)), **metadata}
-    base.tick_log = TickLog(next_log_path(folder), meta)
+    base.tick_log = TickLog(next_log_path(folder, name), meta)
     return base.tick_log
 
 
