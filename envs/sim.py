@@ -234,14 +234,16 @@ class SimCar:
     def place(self, speed: float, steering: float, yaw_rate: float, pending=(),
               servo: float | None = None) -> Reading:
         """Replay (tools/replay_fit.py): after ``start``, set the motion of a recorded reading
-        (slip angle 0: a reading has none). ``pending``: the commands, oldest first, still in
+        (the slip angle of the kinematic regime below 0.5 m/s, else 0: a reading has none).
+        ``pending``: the commands, oldest first, still in
         the action-delay queue (action_delay of them); ``servo``: the steering command the
         servo last got (default ``steering``)."""
         if len(pending) != self.cfg.action_delay:
             raise ValueError(f"place: {len(pending)} pending commands for an action delay of "
                              f"{self.cfg.action_delay}")
         x, y, _, _, yaw, _, _ = self.state
-        self.state = (x, y, float(steering), float(speed), yaw, float(yaw_rate), 0.0)
+        beta = math.atan(math.tan(steering) * P.lr / (P.lf + P.lr)) if speed < 0.5 else 0.0
+        self.state = (x, y, float(steering), float(speed), yaw, float(yaw_rate), beta)
         self.steer_buffer = deque([float(steering if servo is None else servo)] * 2, maxlen=2)
         self.cmd_queue = deque((float(v), float(d)) for v, d in pending)
         reading = self._sense(0.0, 0.0)
