@@ -132,27 +132,74 @@ def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def _drive(ns: int, command) -> dict:
-    return {"header": {"stamp": _stamp(ns), "frame_id": "base_link"},
-            "drive": {"steering_angle": float(command[1]), "steering_angle_velocity": 0.0,
-                      "speed": float(command[0]), "acceleration": 0.0, "jerk": 0.0}}
+# CDR (little endian) with fixed layouts: each topic's frame_id is fixed, so every field sits at
+# a fixed offset and one struct.Struct packs a whole message in a few microseconds. The generic
+# encoder of mcap-ros2-support takes 30 us to 1 ms a message in pure Python, and the writer
+# thread's Python time is time the control thread may wait for the GIL; tests check that these
+# bytes are the library's own.
+_ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR, little endian
+
+
+def _cdr_struct(frame_id: str, codes: str) -> struct.Struct:
+    """The layout: header (stamp, frame_id), then the fields' struct codes (space separated,
+    each aligned to its element size, offsets counted after the encapsulation header)."""
+    fmt, off = f"<4siII{len(frame_id) + 1}s", 12 + len(frame_id) + 1
+    for code in codes.split():
+        align = struct.calcsize("<" + code[-1])
+        pad = -off % align
+        fmt += "x" * pad + code
+        off += pad + struct.calcsize("<" + code)
+    return struct.Struct(fmt)
+
+
+_TICK_LAYOUT = ("tick Q", "episode I", "episode_step I", "phase B", "car_stamp d", "speed d",
+                "steering d", "collision ?", "override ?", "nonfinite_action ?", "reward d",
+                "terminated ?", "truncated ?", "compute_time d", "step_time d", "overrun ?",
+                "deadman b", "takeover ?")
+_TICK_NAMES = tuple(f.split()[0] for f in _TICK_LAYOUT)
+_FRAMES = {"scan": "laser", "imu": "imu", "drive": "base_link", "tick": "base_link"}
+_STRUCTS = {
+    "drive": _cdr_struct(_FRAMES["drive"], "f f f f f"),
+    "imu": _cdr_struct(_FRAMES["imu"], "4d 9d 3d 9d 3d 9d"),
+    "tick": _cdr_struct(_FRAMES["tick"], " ".join(f.split()[1] for f in _TICK_LAYOUT)),
+    "scan_head": _cdr_struct(_FRAMES["scan"], "f f f f f f f I"),
+}
+_NO_ORIENTATION = (0.0, 0.0, 0.0, 1.0, -1.0) + (0.0,) * 8  # REP 145: no orientation estimate
+
+
+def _head(kind: str, ns: int) -> tuple:
+    frame = _FRAMES[kind].encode() + b"\x00"
+    return _ENCAPSULATION, ns // 1_000_000_000, ns % 1_000_000_000, len(frame), frame
+
+
+def encode_drive(ns: int, command) -> bytes:
+    """ackermann_msgs/msg/AckermannDriveStamped: speed and steering angle (the rest 0)."""
+    return _STRUCTS["drive"].pack(*_head("drive", ns), float(command[1]), 0.0,
+                                  float(command[0]), 0.0, 0.0)
+
+
+def encode_imu(ns: int, yaw_rate: float, accel_x: float, accel_y: float) -> bytes:
+    """sensor_msgs/msg/Imu: only the yaw rate and the planar accelerations are measured, the
+    other axes are NaN; covariances 0 (unknown)."""
+    nan, zeros = math.nan, (0.0,) * 9
+    return _STRUCTS["imu"].pack(*_head("imu", ns), *_NO_ORIENTATION, nan, nan, yaw_rate, *zeros,
+                                accel_x, accel_y, nan, *zeros)
+
+
+def encode_tick(ns: int, tick: dict) -> bytes:
+    """rfr_msgs/msg/Tick from a dict of its fields."""
+    return _STRUCTS["tick"].pack(*_head("tick", ns), *(tick[k] for k in _TICK_NAMES))
 
 
 def encode_scan(ns: int, ranges: np.ndarray) -> bytes:
-    """CDR (little endian) of a sensor_msgs/msg/LaserScan, written with numpy: the generic
-    encoder of mcap-ros2-support takes ~1 ms a scan in pure Python (tests check the bytes are
-    the same as its). No return (NaN) is +inf, as REP 117 has it."""
+    """sensor_msgs/msg/LaserScan of the full scan; no return (NaN) is +inf, as REP 117 has it."""
     r = np.asarray(ranges, dtype="<f4")
     r = np.where(np.isnan(r), np.float32(np.inf), r)
     g = SCAN_GEOMETRY
-    frame = b"laser\x00"
-    head = struct.pack("<4siII", b"\x00\x01\x00\x00", ns // 1_000_000_000, ns % 1_000_000_000,
-                       len(frame)) + frame
-    head += b"\x00" * (-(len(head) - 4) % 4)  # align the floats (offsets count after the 4)
-    head += struct.pack("<7fI", g["angle_min"], g["angle_max"], g["angle_increment"],
-                        g["time_increment"], g["scan_time"], g["range_min"], g["range_max"],
-                        r.size)
-    return head + r.tobytes() + struct.pack("<I", 0)
+    head = _STRUCTS["scan_head"].pack(*_head("scan", ns), g["angle_min"], g["angle_max"],
+                                      g["angle_increment"], g["time_increment"], g["scan_time"],
+                                      g["range_min"], g["range_max"], r.size)
+    return head + r.tobytes() + struct.pack("<I", 0)  # no intensities
 
 
 def next_log_path(folder: str, name: str = "ticks") -> str:
@@ -171,7 +218,9 @@ class TickLog:
         self.path = path
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         self._file = open(path, "xb")  # exclusive: never overwrite a log
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES)
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES)  # ros2 profile, zstd chunks
+        self._mcap = self._writer._writer  # the mcap Writer under it: raw CDR and flush
+        self._channels: dict[str, int] = {}
         self._schemas = {name: self._writer.register_msgdef(name, text)
                          for name, text in (LASER_SCAN, IMU, ACKERMANN, TICK, EVENT)}
         self._writer.add_metadata("run", {k: str(v) for k, v in (metadata or {}).items()})
@@ -283,7 +332,7 @@ class TickLog:
                 else:
                     self._write_event(*item[1:])
                     if item[3] in ("episode_end", "log_start"):
-                        self._writer._writer.flush()  # close the chunk (mcap's public flush)
+                        self._mcap.flush()  # close the chunk now
                 if self._file.tell() != before:  # a chunk was written: make it durable
                     self._sync()
             self._writer.finish()
@@ -302,43 +351,30 @@ class TickLog:
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def _message(self, topic, schema, msg, ns, seq, raw: bytes | None = None) -> None:
-        if raw is None:
-            self._writer.write_message(topic, self._schemas[schema], msg, log_time=ns,
-                                       publish_time=ns, sequence=seq)
-        else:  # the scan, encoded above; registered through the library on first use
-            w = self._writer
-            if topic not in w._channel_ids:
-                w._channel_ids[topic] = w._writer.register_channel(
-                    topic=topic, message_encoding="cdr",
-                    schema_id=self._schemas[schema].id)
-            w._writer.add_message(channel_id=w._channel_ids[topic], log_time=ns,
-                                  publish_time=ns, sequence=seq, data=raw)
+    def _message(self, topic, schema, ns, seq, data: bytes) -> None:
+        """An encoded message; each topic's channel is registered on first use."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = self._mcap.register_channel(
+                topic=topic, message_encoding="cdr", schema_id=self._schemas[schema].id)
+        self._mcap.add_message(channel_id=channel, log_time=ns, publish_time=ns, sequence=seq,
+                               data=data)
 
     def _write_tick(self, seq, ns, cmd_ns, tick, scan, imu, applied, base, learner) -> None:
         seq32 = seq % 2**32
         for topic, cmd in (("/drive", applied), ("/drive/base", base),
                            ("/drive/learner", learner)):
             if cmd is not None:
-                self._message(topic, ACKERMANN[0], _drive(cmd_ns, cmd), cmd_ns, seq32)
-        self._message("/scan", LASER_SCAN[0], None, ns, seq32, raw=encode_scan(ns, scan))
-        nan = math.nan
-        self._message("/imu", IMU[0], {
-            "header": {"stamp": _stamp(ns), "frame_id": "imu"},
-            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            "orientation_covariance": [-1.0] + [0.0] * 8,  # no orientation estimate (REP 145)
-            # only the yaw rate and the planar accelerations are measured: the rest is NaN
-            "angular_velocity": {"x": nan, "y": nan, "z": imu[0]},
-            "angular_velocity_covariance": [0.0] * 9,
-            "linear_acceleration": {"x": imu[1], "y": imu[2], "z": nan},
-            "linear_acceleration_covariance": [0.0] * 9}, ns, seq32)
-        tick["header"] = {"stamp": _stamp(ns), "frame_id": "base_link"}
-        self._message("/tick", TICK[0], tick, ns, seq32)  # last: a tick with /tick is whole
+                self._message(topic, ACKERMANN[0], cmd_ns, seq32, encode_drive(cmd_ns, cmd))
+        self._message("/scan", LASER_SCAN[0], ns, seq32, encode_scan(ns, scan))
+        self._message("/imu", IMU[0], ns, seq32, encode_imu(ns, *imu))
+        # last: a tick whose /tick was read has all its messages in the file
+        self._message("/tick", TICK[0], ns, seq32, encode_tick(ns, tick))
 
     def _write_event(self, seq, ns, kind, episode, detail) -> None:
-        self._message("/events", EVENT[0], {
+        self._writer.write_message("/events", self._schemas[EVENT[0]], {
             "header": {"stamp": _stamp(ns), "frame_id": ""}, "tick": seq, "episode": episode,
-            "kind": kind, "detail": detail}, ns, seq % 2**32)
+            "kind": kind, "detail": detail}, log_time=ns, publish_time=ns, sequence=seq % 2**32)
 
 
 def _jsonable(obj):

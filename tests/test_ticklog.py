@@ -1,5 +1,5 @@
 """The run log (envs/ticklog.py): what a sim run sends is what is read back, message for message;
-the scan's fast encoder writes the bytes of the library's own; a killed writer leaves a file that
+the fast encoders write the bytes of the library's own; a killed writer leaves a file that
 reads up to its last chunk; a resume starts a new file; the scripts' --log-ticks."""
 import glob
 import os
@@ -127,21 +127,47 @@ def test_a_sim_run_reads_back_exactly_what_was_sent(tmp_path):
     assert (run.deadman == -1).all() and not run.takeover.any()  # the sim has neither
 
 
-def test_the_scan_encoder_writes_the_library_s_bytes():
-    """encode_scan (numpy) must give exactly what mcap-ros2-support's own encoder gives for
-    the LaserScan definition, NaN written as +inf (REP 117: no return)."""
+def library_encoder(definition):
     from mcap_ros2._dynamic import serialize_dynamic
-    name, text = ticklog.LASER_SCAN
-    encode = serialize_dynamic(name, text)[name]
+    name, text = definition
+    return serialize_dynamic(name, text)[name]
+
+
+def header(ns, frame):
+    return {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": frame}
+
+
+NS = 1_765_432_109_876_543_210
+
+
+def test_the_fast_encoders_write_the_library_s_bytes():
+    """Each struct-packed message is byte for byte what mcap-ros2-support's own encoder writes
+    from the ros2msg definition (NaN scan ranges as +inf: REP 117, no return)."""
     ranges = np.linspace(0.05, 19.9, 1081)
     ranges[[0, 7, 1080]] = np.nan
-    ns = 1_765_432_109_876_543_210
-    expected = encode({
-        "header": {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": "laser"},
-        **ticklog.SCAN_GEOMETRY,
+    assert ticklog.encode_scan(NS, ranges) == library_encoder(ticklog.LASER_SCAN)({
+        "header": header(NS, "laser"), **ticklog.SCAN_GEOMETRY,
         "ranges": np.where(np.isnan(ranges), np.inf, ranges).astype(np.float32).tolist(),
         "intensities": []})
-    assert ticklog.encode_scan(ns, ranges) == expected
+    assert ticklog.encode_drive(NS, (2.5, -0.3)) == library_encoder(ticklog.ACKERMANN)({
+        "header": header(NS, "base_link"), "drive": {
+            "steering_angle": -0.3, "steering_angle_velocity": 0.0, "speed": 2.5,
+            "acceleration": 0.0, "jerk": 0.0}})
+    nan = float("nan")
+    assert ticklog.encode_imu(NS, 1.25, -3.5, 0.75) == library_encoder(ticklog.IMU)({
+        "header": header(NS, "imu"), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        "orientation_covariance": [-1.0] + [0.0] * 8,
+        "angular_velocity": {"x": nan, "y": nan, "z": 1.25},
+        "angular_velocity_covariance": [0.0] * 9,
+        "linear_acceleration": {"x": -3.5, "y": 0.75, "z": nan},
+        "linear_acceleration_covariance": [0.0] * 9})
+    tick = {"tick": 2**40 + 3, "episode": 7, "episode_step": 123, "phase": 2,
+            "car_stamp": 12.34, "speed": 2.1, "steering": -0.2, "collision": True,
+            "override": False, "nonfinite_action": True, "reward": -1.5, "terminated": True,
+            "truncated": False, "compute_time": 0.004, "step_time": 0.016, "overrun": True,
+            "deadman": -1, "takeover": True}
+    assert ticklog.encode_tick(NS, tick) == library_encoder(ticklog.TICK)(
+        {"header": header(NS, "base_link"), **tick})
     g = ticklog.SCAN_GEOMETRY  # the UST-20LX: 270 deg in 0.25 deg steps, centred ahead
     assert g["angle_min"] == pytest.approx(-np.radians(135)) and \
         g["angle_increment"] == pytest.approx(np.radians(0.25))
