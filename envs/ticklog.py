@@ -26,7 +26,8 @@ decodes it from the schema in the file; ``ros2 bag play`` skips its two topics w
 
 Crash safety: the file is chunked (about one second of driving a chunk, and a chunk closes at
 every episode end) and each chunk reaches the disk (fsync) when it is written, so a run killed at
-any point leaves a file that reads up to its last chunk. Cost: the control thread only copies the
+any point leaves a file that reads up to its last chunk (``python -m envs.ticklog recover LOG``
+rewrites it as a complete file, index and footer, for tools that need them). Cost: the control thread only copies the
 tick's values onto a queue; a writer thread encodes, compresses and writes (benchmarks/
 bench_ticklog.py measures both). A writer that fails (a full disk) stops logging with one warning;
 it never stops the car.
@@ -525,3 +526,53 @@ def read_log(path: str, scans: bool = False) -> RunLog:
                   accel_y=imu[:, 2], applied=cmds["/drive"], base=cmds["/drive/base"],
                   learner=cmds["/drive/learner"], log_time=log_time, scan=scan, events=events,
                   metadata=metadata, complete=complete, problem=problem, **a)
+
+
+def recover(src: str, dst: str) -> tuple[int, str | None]:
+    """Rewrite what is readable of ``src`` (a killed run's log: no summary, no footer) as a
+    complete file ``dst``, so that tools that need the index (``ros2 bag play``) open it.
+    Returns (messages copied, the problem that ended the reading or None)."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise LogError(f"{dst}: recover writes a new file, not over {src}")
+    schemas, channels, copied, problem = {}, {}, 0, None
+    with open(src, "rb") as f, open(dst, "xb") as out:
+        w = Writer(out, chunk_size=CHUNK_BYTES)
+        w.start(profile="ros2", library="rfr ticklog recover")
+        try:
+            for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 28).records:
+                if isinstance(rec, Schema) and rec.id not in schemas:
+                    schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel) and rec.id not in channels:
+                    channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                          schemas.get(rec.schema_id, 0),
+                                                          rec.metadata)
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, rec.metadata)
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    w.add_message(channels[rec.channel_id], rec.log_time, rec.data,
+                                  rec.publish_time, rec.sequence)
+                    copied += 1
+        except Exception as e:  # noqa: BLE001 - the end of what can be read
+            problem = "it ends mid-record" if isinstance(e, EndOfFile) else \
+                f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
+        w.finish()
+    return copied, problem
+
+
+if __name__ == "__main__":
+    # python -m envs.ticklog recover runs/<run>/ticks-000.mcap [out.mcap]
+    if len(sys.argv) not in (3, 4) or sys.argv[1] != "recover":
+        sys.exit("usage: python -m envs.ticklog recover LOG [OUT]  (OUT: LOG with "
+                 ".recovered.mcap)")
+    src = sys.argv[2]
+    dst = sys.argv[3] if len(sys.argv) == 4 else os.path.splitext(src)[0] + ".recovered.mcap"
+    try:
+        n, why = recover(src, dst)
+    except (LogError, OSError) as e:
+        sys.exit(f"error: {e}")
+    print(f"{dst}: {n} messages" + (f" (the source stops: {why})" if why else ""))

@@ -261,6 +261,16 @@ def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_chunk(tmp_path):
         env.step(np.array([1.5, 0.25]))
         speeds.append(env.unwrapped.reading.speed)
     assert run.speed.tolist() == speeds
+    # recovered into a complete file (summary, index, footer: what ros2 bag play needs)
+    fixed = str(tmp_path / "recovered.mcap")
+    copied, why = ticklog.recover(path, fixed)
+    assert why == "it ends mid-record" and copied > 0
+    again = ticklog.read_log(fixed)
+    assert again.complete and again.speed.tolist() == speeds
+    from mcap.reader import make_reader
+    with open(fixed, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == copied and summary.chunk_indexes
 
 
 def test_a_resume_starts_a_new_file_and_the_old_one_stays(tmp_path):
