@@ -17,7 +17,6 @@ from .config import EnvConfig
 from .mdp import Reading, ResetFreeEnv
 from .real import RealCarConfig, RealCarUnavailable
 from .sim import SimCar
-from .ticklog import attach as log_ticks
 
 SIM_ID = "ResetFreeRacing-v0"
 REAL_ID = "ResetFreeRacingReal-v0"
@@ -62,6 +61,13 @@ def make(cfg: EnvConfig | None = None, residual: bool = False, real: bool = Fals
     env = ResetFreeEnv(car, cfg, base if base is not None else base_policy(cfg),
                        indicator(cfg), residual=residual, render_mode=render_mode, arena=arena)
     return env
+
+
+def log_ticks(env: gym.Env, folder: str, name: str = "ticks", **metadata):
+    """Record every control tick of ``env`` to the next free folder/name-NNN.mcap (MCAP, ROS 2
+    message types; see envs/ticklog.py); ``env.close()`` finishes the file."""
+    from .ticklog import attach  # the MCAP libraries only for a run that logs
+    return attach(env, folder, name, **metadata)
 
 
 def record_video(env: gym.Env, folder: str, every: int = 25) -> gym.Env:
