@@ -105,7 +105,7 @@ TICK = ("rfr_msgs/msg/Tick", _msgdef(
     "bool truncated\n"
     "float64 compute_time     # s from the previous reading's arrival to this command's send\n"
     "float64 step_time        # s from the command's send to this reading's arrival\n"
-    "bool overrun             # the command missed its control period\n"
+    "bool overrun             # missed its period (the real car's count; sim: compute > 20 ms)\n"
     "int8 deadman             # -1 the car reports no deadman, 0 released, 1 held\n"
     "bool takeover            # a human drives (false where the car reports none)\n", *_HDR_DEPS))
 EVENT = ("rfr_msgs/msg/Event", _msgdef(

@@ -35,18 +35,20 @@ class BackOut:
         pass
 
 
-def weave(folder, ticks=300, **settings):
+def weave(folder, ticks=300, episode=10_000, **settings):
     """A drive on an open floor: speed steps between 1.2 and 2.2 m/s, steering weaving around a
     left curve (so both the dynamic and the slip terms are excited). Returns the log's path."""
-    env = envs.make(EnvConfig(wall_radius=8.0, lidar_noise=0.0, max_episode_steps=10_000,
+    env = envs.make(EnvConfig(wall_radius=8.0, lidar_noise=0.0, max_episode_steps=episode,
                               **settings), base=Still())
     log = envs.log_ticks(env, str(folder))
     env.reset(seed=0)
     for i in range(ticks):
         t = 0.02 * i
         speed = 1.2 + 1.0 * (np.sin(2 * np.pi * t / 3.0) > 0)
-        _, _, term, _, _ = env.step(np.array([speed, 0.15 + 0.2 * np.sin(2 * np.pi * t / 1.3)]))
+        _, _, term, trunc, _ = env.step(np.array([speed, 0.15 + 0.2 * np.sin(2 * np.pi * t / 1.3)]))
         assert not term
+        if trunc:  # the sim holds nothing: the drive goes on through the reset-free reset
+            env.reset()
     env.close()
     return log.path
 
@@ -79,6 +81,17 @@ def test_replay_at_the_true_settings_reproduces_a_log_with_collisions_and_resets
     err = np.abs(sim[f.mask] - rec).max(axis=0)
     assert (err[:2] < 1e-6).all() and (err[2:] < 1e-4).all()  # (measured: <= 1.4e-6 m/s^2)
     assert f.mask.sum() > 0.6 * (run.phase >= 2).sum()  # most driven ticks were replayed
+
+
+def test_episode_ends_without_a_pause_do_not_cut_the_replay(tmp_path):
+    path = weave(tmp_path, ticks=250, episode=60, mu=0.3)
+    run = ticklog.read_log(path)
+    assert (run.phase == ticklog.PHASES.index("resume")).sum() == 4
+    (seg,) = replay_fit.segments(run, 10_000)  # one stretch: the resume readings change nothing
+    cfg = replay_fit.replay_config(EnvConfig(), 0.3, 1.0, "linear", 0)
+    f = replay_fit.Fit(run, [seg])
+    assert f.mask.sum() == 250
+    assert np.abs(replay_fit.replay(run, [seg], cfg)[f.mask] - f.rec[f.mask]).max() < 1e-4
 
 
 def test_the_fit_recovers_mu_and_the_action_delay(gap_log):

@@ -115,6 +115,8 @@ def replay(run, segs, cfg: EnvConfig) -> np.ndarray:
         car.place(run.speed[first], run.steering[first], run.yaw_rate[first],
                   pending=pending[1:], servo=pending[0][1])
         for i in range(first + 1, last + 1):
+            if np.isnan(run.applied[i, 0]):
+                continue  # a pause that changed nothing: no command, no time
             r = car.step(*run.applied[i])
             out[i] = (r.speed, r.yaw_rate, r.accel_x, r.accel_y)
     return out
@@ -135,7 +137,7 @@ class Fit:
         self.mask = np.zeros(len(run), dtype=bool)
         for first, last in segs:
             self.mask[first + 1:last + 1] = True
-        self.mask &= np.all(np.isfinite(rec), axis=1)
+        self.mask &= np.all(np.isfinite(rec), axis=1) & ~np.isnan(run.applied[:, 0])
         self.rec = rec
         self.scale = np.maximum(np.nanstd(rec[self.mask], axis=0), FLOORS)
         self.evals = 0
