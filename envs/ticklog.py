@@ -27,9 +27,10 @@ decodes it from the schema in the file; ``ros2 bag play`` skips its two topics w
 Crash safety: the file is chunked (about one second of driving a chunk, and a chunk closes at
 every episode end) and each chunk reaches the disk (fsync) when it is written, so a run killed at
 any point leaves a file that reads up to its last chunk (``python -m envs.ticklog recover LOG``
-rewrites it as a complete file, index and footer, for tools that need them). Cost: the control thread only copies the
-tick's values onto a queue; a writer thread encodes, compresses and writes (benchmarks/
-bench_ticklog.py measures both). A writer that fails (a full disk) stops logging with one warning;
+rewrites it as a complete file, index and footer, for tools that need them).
+
+Cost: the control thread only copies the tick's values onto a queue; a writer thread encodes,
+compresses and writes (benchmarks/bench_ticklog.py measures both). A writer that fails (a full disk) stops logging with one warning;
 it never stops the car.
 """
 from __future__ import annotations
