@@ -6,9 +6,9 @@
 The simulated car (envs/sim.py's SimCar) is driven with the recorded commands, one segment of
 continuous driving at a time, from each segment's recorded first reading (speed, steering, yaw
 rate; a reading has no slip angle: SimCar.place takes the kinematic one below 0.5 m/s, else 0).
-Its speed, yaw rate and the two accelerations are compared tick by tick with the recorded ones: the signals the car measures, so
-no localisation is needed. Least squares on those four traces (each divided by the recorded
-signal's standard deviation) over:
+Its speed, yaw rate and the two accelerations are compared tick by tick with the recorded ones:
+the signals the car measures, so no localisation is needed. Least squares on those four traces
+(each divided by the recorded signal's standard deviation) over:
 
 - the tyre model and the delay, a small grid;
 - friction mu (and, for the saturating tyres, the cornering-stiffness scale), a bounded search
