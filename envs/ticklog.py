@@ -30,8 +30,8 @@ any point leaves a file that reads up to its last chunk (``python -m envs.ticklo
 rewrites it as a complete file, index and footer, for tools that need them).
 
 Cost: the control thread only copies the tick's values onto a queue; a writer thread encodes,
-compresses and writes (benchmarks/bench_ticklog.py measures both). A writer that fails (a full disk) stops logging with one warning;
-it never stops the car.
+compresses and writes (benchmarks/bench_ticklog.py measures both). A writer that fails (a full
+disk) stops logging with one warning; it never stops the car.
 """
 from __future__ import annotations
 
