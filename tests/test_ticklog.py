@@ -309,3 +309,20 @@ def test_mppi_log_ticks_records_every_step(tmp_path):
     run = ticklog.read_log(path)
     assert run.complete and run.metadata["script"] == "mppi"
     assert (run.phase == ticklog.PHASES.index("learner")).sum() == 30
+
+
+def test_a_failing_disk_stops_the_log_with_one_warning_and_the_run_goes_on(tmp_path, capsys):
+    env = envs.make(EnvConfig(lidar_noise=0.0), base=BackOut())
+    log = envs.log_ticks(env, str(tmp_path))
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    log._mcap.add_message = full
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(np.array([1.0, 0.0]))  # never raises: logging must not stop the car
+    env.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stopped" in err[0] and "No space left" in err[0]
+    assert log.error is not None and not log._thread.is_alive()
