@@ -155,3 +155,24 @@ def test_corrupt_and_truncated_logs_give_one_clear_line(gap_log, tmp_path):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(("note:", "error:")), p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_the_cornering_stiffness_scale_is_mu_s_twin_only_with_linear_tyres():
+    """EnvConfig.cornering_stiffness scales C_Sf and C_Sr: with linear tyres (F_y = mu C F_z a)
+    mu 0.5 equals mu 0.25 at twice the stiffness bit for bit; with saturating tyres
+    (mu F_z tanh(C a)) the two differ, which is what lets the fit tell them apart."""
+    from envs.sim import SimCar
+
+    def drive(**kw):
+        car = SimCar(EnvConfig(wall_radius=8.0, lidar_noise=0.0, **kw))
+        car.start(0)
+        out = []
+        for i in range(150):
+            r = car.step(2.5, 0.35 * np.sin(i / 8))
+            out.append((r.speed, r.yaw_rate, r.accel_y))
+        return np.array(out)
+
+    assert np.array_equal(drive(mu=0.5), drive(mu=0.25, cornering_stiffness=2.0))
+    assert not np.array_equal(drive(mu=0.25), drive(mu=0.25, cornering_stiffness=2.0))
+    sat = dict(tyre_model="saturating")
+    assert np.abs(drive(mu=0.5, **sat) - drive(mu=0.25, cornering_stiffness=2.0, **sat)).max() > 0.1
