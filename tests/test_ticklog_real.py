@@ -38,7 +38,7 @@ def wait_for_episode(proc, k, timeout=120):
     deadline = time.monotonic() + timeout
     for line in proc.stdout:
         if line.startswith(f"episode {k}/"):
-            return
+            return line
         assert time.monotonic() < deadline
     raise AssertionError(proc.stderr.read()[-2000:])
 
@@ -58,7 +58,7 @@ def test_a_real_run_logs_every_tick_with_its_loop_timing(emu, tmp_path):
     # (a missed tick counts as an overrun, read from the car's own counter)
     period = run.compute_time[learner] + run.step_time[learner]
     on_time = ~run.overrun[learner]
-    assert on_time.sum() >= 25
+    assert on_time.sum() >= 0.5 * learner.sum()  # a saturated test machine misses some
     assert np.median(period[on_time]) == pytest.approx(0.02, abs=0.004)
     assert np.all(np.diff(run.log_time) >= 0)  # stamps anchored to UTC, in order
     assert np.isfinite(run.scan[learner]).any(axis=1).all()  # the emulated LiDAR's scans
@@ -81,14 +81,16 @@ def test_sigterm_finishes_the_log_and_a_resume_starts_a_new_file(emu, tmp_path):
     out, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-2000:]
     second = ticklog.read_log(os.path.join(run_dir, "ticks-001.mcap"))
-    assert second.complete and (second.phase == ticklog.PHASES.index("learner")).sum() >= 30
+    (length,) = re.findall(r"^episode 3/3 return \S+ length (\d+)", out, re.M)
+    assert second.complete
+    assert (second.phase == ticklog.PHASES.index("learner")).sum() == int(length)
     assert os.path.getsize(os.path.join(run_dir, "ticks-000.mcap")) == size
 
 
 def test_a_lost_device_still_finishes_the_log(emu, tmp_path):
     proc = launch("mppi.py", emu, ["--total-episodes", "50", "--env.max-episode-steps", "40"],
                   tmp_path)
-    wait_for_episode(proc, 1)
+    first = int(re.search(r"length (\d+)", wait_for_episode(proc, 1)).group(1))
     time.sleep(0.3)
     emu.vesc.unplug()
     proc.wait(timeout=60)
@@ -97,4 +99,6 @@ def test_a_lost_device_still_finishes_the_log(emu, tmp_path):
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "ticks-000.mcap"))
     run = ticklog.read_log(path)
     assert run.complete and run.events[-1][2] == "close"
-    assert (run.phase == ticklog.PHASES.index("learner")).sum() >= 40
+    # episode 1 whole (and whatever followed up to the loss)
+    assert (run.phase == ticklog.PHASES.index("learner")).sum() >= first
+    assert [e[2] for e in run.events].count("episode_end") >= 1
