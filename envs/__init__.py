@@ -2,6 +2,7 @@
 
     env = envs.make(envs.EnvConfig(), residual=True)        # simulated car
     env = envs.make(cfg, real=True, real_car=RealCarConfig(...))   # the physical car
+    envs.log_ticks(env, "runs/<run>")       # every tick to runs/<run>/ticks-NNN.mcap
 
 The simulator is also registered with gymnasium as ``ResetFreeRacing-v0``.
 """
@@ -21,7 +22,7 @@ SIM_ID = "ResetFreeRacing-v0"
 REAL_ID = "ResetFreeRacingReal-v0"
 
 __all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
-           "SimCar", "make", "base_policy", "env_id", "hparams_table", "record_video"]
+           "SimCar", "make", "base_policy", "log_ticks", "env_id", "hparams_table", "record_video"]
 
 
 def env_id(real: bool = False) -> str:
@@ -60,6 +61,13 @@ def make(cfg: EnvConfig | None = None, residual: bool = False, real: bool = Fals
     env = ResetFreeEnv(car, cfg, base if base is not None else base_policy(cfg),
                        indicator(cfg), residual=residual, render_mode=render_mode, arena=arena)
     return env
+
+
+def log_ticks(env: gym.Env, folder: str, name: str = "ticks", **metadata):
+    """Record every control tick of ``env`` to the next free folder/name-NNN.mcap (MCAP, ROS 2
+    message types; see envs/ticklog.py); ``env.close()`` finishes the file."""
+    from .ticklog import attach  # the MCAP libraries only for a run that logs
+    return attach(env, folder, name, **metadata)
 
 
 def record_video(env: gym.Env, folder: str, every: int = 25) -> gym.Env:

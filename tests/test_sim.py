@@ -223,14 +223,15 @@ def test_simulated_scan_reading_and_noise():
     car = SimCar(EnvConfig(lidar_noise=0.01))
     reading = car.start(3)
     x, y, _, _, yaw, _, _ = car.state
-    exact = ray_ranges(x + 0.1 * math.cos(yaw), y + 0.1 * math.sin(yaw), yaw, 1.5, 0.0)
+    exact = ray_ranges(x + 0.1 * math.cos(yaw), y + 0.1 * math.sin(yaw), yaw,
+                       car.cfg.wall_radius, 0.0)
     err = reading.scan - exact
     assert 0.007 < err.std() < 0.013 and abs(err.mean()) < 0.002
     assert SimCar(EnvConfig()).start(3).scan == pytest.approx(reading.scan)  # seeded
 
 
 def test_wall_contact_stops_the_car_and_it_can_drive_away():
-    car = SimCar(quiet())
+    car = SimCar(quiet(wall_radius=1.5))  # a small arena: the wall is near
     car.start(0)
     poses = []
     for _ in range(100):  # full speed straight at the wall
@@ -255,7 +256,7 @@ def test_wall_contact_stops_the_car_and_it_can_drive_away():
 
 
 def test_a_car_stopped_by_the_wall_holds_the_kinematic_slip_of_its_steering():
-    car = SimCar(quiet())
+    car = SimCar(quiet(wall_radius=1.5))  # a small arena: the wall is near
     car.start(0)
     for _ in range(200):  # turning at 3 m/s, it circles wider than the arena and hits the wall
         car.step(3.0, 0.2)
