@@ -5,6 +5,10 @@ helpers (symlog, two-hot, SimNorm, layers), the world model, the agent (update a
 planning with a deadline), the replay buffer of whole episodes, checkpoints, and the loop.
 Defaults are the official ones (5M preset, 101 bins, horizon 3, 512 samples, 6 iterations...).
 
+Where the paper and the official code differ, the code is followed: the policy prior's entropy
+bonus is the code's "scaled entropy" (see WorldModel.pi), and the policy's gradients are cleared
+after its step, so that the world model's gradient norm and clip count only its own.
+
 Differences from the official code, all forced by this task or made for the CPU:
 - Schedule as in the paper: no gradient step while the car drives. The first episodes use
   uniform random actions until --seed-steps (2500) steps are collected; after that episode one
@@ -373,19 +377,19 @@ class WorldModel(nn.Module):
         return self.termination_head(z)
 
     def pi(self, z):
-        """Policy prior: (sampled action, mean action, entropy term), actions tanh-squashed."""
+        """Policy prior: (sampled action, mean action, entropy term), actions tanh-squashed.
+        The entropy term is the official code's "scaled entropy": minus the action size times
+        the Gaussian log-probability of the pre-squash sample, without the tanh correction
+        (the paper's squashed log-probability is not what the official policy loss uses; the
+        official code writes it as -log_prob * scaled / (log_prob + 1e-8), which differs from
+        this by a relative 1e-8 / |log_prob|)."""
         mean, log_std = self.pi_head(z).chunk(2, -1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
             torch.tanh(log_std) + 1)  # smoothly into [log_std_min, log_std_max]
         eps = torch.randn_like(mean)
-        u = mean + eps * log_std.exp()
         gauss = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
-        action = torch.tanh(u)
-        # log-prob of the squashed Gaussian; the Gaussian part scaled by the action size
-        # (the official "scaled" entropy)
-        log_prob = gauss * mean.shape[-1] - torch.log(F.relu(1 - action.pow(2)) + 1e-6).sum(
-            -1, keepdim=True)
-        return action, torch.tanh(mean), -log_prob
+        action = torch.tanh(mean + eps * log_std.exp())
+        return action, torch.tanh(mean), -mean.shape[-1] * gauss
 
     def q(self, z, a, kind: str = "all", target: bool = False, detach: bool = False):
         """kind 'all': logits of every head (num_q, ..., bins); 'min' / 'avg': the min / mean
@@ -451,9 +455,10 @@ class TDMPC2:
         self.probe_every = self.probe_in = 8
 
     # --- learning ---
-    def update(self, batch) -> dict:
-        """One gradient step of the world model and one of the policy prior on a batch of
-        sub-trajectories: obs (H+1, B, D), action (H, B, A), reward and terminated (H, B, 1)."""
+    def world_model_loss(self, batch):
+        """The world model's loss on a batch of sub-trajectories: obs (H+1, B, D), action
+        (H, B, A), reward and terminated (H, B, 1). Returns (total, its parts, the latent
+        rollout (H+1, B, L)); leaves the model in training mode."""
         a, m = self.a, self.model
         obs, action, reward, terminated = batch
         H = a.horizon
@@ -476,30 +481,44 @@ class TDMPC2:
         value_loss = (soft_ce(q_logits, td_target.expand_as(q_logits[..., :1]), m.bins)
                       .mean((2, 3)) * rho).sum()
         termination_loss = F.binary_cross_entropy_with_logits(m.termination(zs[1:]), terminated)
-        total = (a.consistency_coef * consistency / H + a.reward_coef * reward_loss / H
-                 + a.value_coef * value_loss / (H * a.num_q)
+        parts = {"consistency_loss": consistency / H, "reward_loss": reward_loss / H,
+                 "value_loss": value_loss / (H * a.num_q), "termination_loss": termination_loss}
+        total = (a.consistency_coef * parts["consistency_loss"]
+                 + a.reward_coef * parts["reward_loss"] + a.value_coef * parts["value_loss"]
                  + a.termination_coef * termination_loss)
+        return total, parts, zs
+
+    def policy_loss(self, zs):
+        """The policy prior's loss on (detached) latents (H+1, B, L): minus the scaled Q (mean
+        of two heads, held fixed) and the entropy bonus, weighted by rho^t. Returns (loss,
+        entropy term)."""
+        m = self.model
+        pi_action, _, entropy = m.pi(zs)
+        q = m.q(zs, pi_action, "avg", detach=True)
+        self.scale.update(q[0])
+        q = q / self.scale.value
+        return (-(self.a.entropy_coef * entropy + q).mean((1, 2)) * self.rho).mean(), entropy
+
+    def update(self, batch) -> dict:
+        """One gradient step of the world model and one of the policy prior on a batch of
+        sub-trajectories (see world_model_loss)."""
+        a, m = self.a, self.model
+        total, parts, zs = self.world_model_loss(batch)
         self.optim.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = nn.utils.clip_grad_norm_(m.parameters(), a.grad_clip_norm)
         self.optim.step()
 
-        # policy prior: maximise the scaled Q (mean of two heads, held fixed) plus entropy
-        zs = zs.detach()
-        pi_action, _, entropy = m.pi(zs)
-        q = m.q(zs, pi_action, "avg", detach=True)
-        self.scale.update(q[0])
-        q = q / self.scale.value
-        pi_loss = (-(a.entropy_coef * entropy + q).mean((1, 2)) * self.rho).mean()
-        self.pi_optim.zero_grad(set_to_none=True)
+        pi_loss, entropy = self.policy_loss(zs.detach())
         pi_loss.backward()
         nn.utils.clip_grad_norm_(m.pi_head.parameters(), a.grad_clip_norm)
         self.pi_optim.step()
+        # cleared here, as in the official code: the next update's world-model gradient norm
+        # and clip (over all of the model's parameters) must see only the world model's own
+        self.pi_optim.zero_grad(set_to_none=True)
         m.soft_update_target(a.tau)
         m.eval()
-        return {"consistency_loss": consistency.detach() / H, "reward_loss": reward_loss.detach() / H,
-                "value_loss": value_loss.detach() / (H * a.num_q),
-                "termination_loss": termination_loss.detach(), "total_loss": total.detach(),
+        return {**{k: v.detach() for k, v in parts.items()}, "total_loss": total.detach(),
                 "pi_loss": pi_loss.detach(), "grad_norm": grad_norm.detach(),
                 "pi_scale": self.scale.value.clone(), "entropy": entropy.detach().mean()}
 

@@ -146,6 +146,64 @@ def test_buffer_samples_never_cross_an_episode_boundary():
         [last[int(e)] for e in ep[0]])).float())
 
 
+# --- the update, as the official code computes it ------------------------------------------
+def test_policy_entropy_term_is_the_official_scaled_entropy():
+    """The policy loss's entropy term: minus the action size (2) times the Gaussian
+    log-probability of the pre-squash sample, without the tanh correction."""
+    torch.manual_seed(0)
+    m = tdmpc2.WorldModel(75, 2, small_args())
+    last = m.pi_head[-1]  # known outputs: mean (0.3, -0.5), raw log-std (0, 0.4)
+    torch.nn.init.zeros_(last.weight)
+    last.bias.data = torch.tensor([0.3, -0.5, 0.0, 0.4])
+    z = m.encode(torch.rand(6, 75))
+    torch.manual_seed(1)
+    eps = torch.randn(6, 2).double()  # the noise m.pi draws after the same seed
+    torch.manual_seed(1)
+    action, mean_action, entropy = m.pi(z)
+    # log std squashed into [-10, 2]: -10 + 6 (tanh(raw) + 1)
+    log_std = torch.tensor([-10 + 6 * (np.tanh(0.0) + 1), -10 + 6 * (np.tanh(0.4) + 1)],
+                           dtype=torch.float64)
+    mean = torch.tensor([0.3, -0.5], dtype=torch.float64)
+    log_n = (-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1, keepdim=True)
+    torch.testing.assert_close(entropy.double(), -2 * log_n, rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(action.double(), torch.tanh(mean + eps * log_std.exp()))
+    torch.testing.assert_close(mean_action.double(), torch.tanh(mean).expand(6, 2))
+    # the tanh correction would change it by sum log(1 - a^2): -0.24 to -0.42 here
+    assert (torch.log(1 - action.pow(2)).sum(-1) < -0.2).all()
+
+
+def test_world_model_gradient_norm_and_clip_see_only_its_own_gradients():
+    """After two updates the logged (and clipped) world-model gradient norm is the norm of the
+    world-model loss's own gradients, computed separately on a copy; a leftover of the policy's
+    gradients would show (entropy coefficient 1: the policy's gradients are large; clip 1: the
+    clip acts)."""
+    torch.manual_seed(0)
+    agent = tdmpc2.TDMPC2(75, 2, small_args(entropy_coef=1.0, grad_clip_norm=1.0),
+                          torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    H, B = 3, 16
+    batch = (torch.rand(H + 1, B, 75, generator=g), torch.rand(H, B, 2, generator=g) * 2 - 1,
+             torch.randn(H, B, 1, generator=g), (torch.rand(H, B, 1, generator=g) < 0.2).float())
+    agent.update(batch)
+    ref = tdmpc2.copy.deepcopy(agent)
+    for p in ref.model.parameters():
+        p.grad = None
+    rng = torch.get_rng_state()
+    ref.world_model_loss(batch)[0].backward()  # the same random draws as the update below
+    own = {n: p.grad for n, p in ref.model.named_parameters() if p.grad is not None}
+    assert not any(n.startswith("pi_head") for n in own)
+    own_norm = torch.sqrt(sum(v.pow(2).sum() for v in own.values())).item()
+    assert own_norm > 2  # so the clip at 1 acts
+    torch.set_rng_state(rng)
+    metrics = agent.update(batch)
+    assert metrics["grad_norm"].item() == pytest.approx(own_norm, rel=1e-5)
+    scale = 1.0 / (own_norm + 1e-6)  # clip_grad_norm_'s factor
+    for n, p in agent.model.named_parameters():  # the world model's clipped gradients
+        if n in own:
+            torch.testing.assert_close(p.grad, own[n] * scale, rtol=1e-4, atol=1e-9)
+    assert all(p.grad is None for p in agent.model.pi_head.parameters())
+
+
 # --- the planner ----------------------------------------------------------------------------
 def known_model_agent(target, **kw):
     """A world model whose reward is known: r = -|a - target|_1, the latent never changes,
