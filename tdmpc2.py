@@ -178,6 +178,10 @@ class Args:
     plan_deadline_ms: float | None = None
     """planning budget per action in ms: stop iterating before it is exceeded (None: run all
     iterations; with --real the default is 15 ms)"""
+    bf16: bool = False
+    """mixed precision: the matrix work of updates and planning in bf16 (autocast); weights,
+    optimiser state, losses and the two-hot / symlog arithmetic stay fp32. On a CPU it needs bf16
+    matrix units (AMX or AVX512-BF16; refused without them, where it would be slower)"""
 
 
 def obs_dim_of(cfg: envs.EnvConfig) -> int:
@@ -186,6 +190,20 @@ def obs_dim_of(cfg: envs.EnvConfig) -> int:
 
 
 ACT_DIM = 2  # [speed, steering]
+
+
+def cpu_bf16_units() -> list[str]:
+    """The CPU's bf16 matrix instructions as /proc/cpuinfo names them (x86: amx_bf16,
+    avx512_bf16; Arm: bf16); empty where there are none or the file cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    have = set(line.split(":", 1)[1].split())
+                    return [u for u in ("amx_bf16", "avx512_bf16", "bf16") if u in have]
+    except OSError:
+        pass
+    return []
 
 
 def resolve(args: Args) -> None:
@@ -329,7 +347,9 @@ class QEnsemble(nn.Module):
             if i < 2:
                 if i == 0 and self.dropout > 0:
                     h = F.dropout(h, self.dropout, self.training)
-                h = mish(torch.addcmul(beta[i], F.layer_norm(h, h.shape[-1:]), g[i]))
+                # the affine part in h's dtype: under --bf16 the hidden layers stay bf16
+                h = mish(torch.addcmul(beta[i].to(h.dtype), F.layer_norm(h, h.shape[-1:]),
+                                       g[i].to(h.dtype)))
         return h
 
 
@@ -362,19 +382,22 @@ class WorldModel(nn.Module):
             nn.init.trunc_normal_(m.weight, std=0.02)
             nn.init.zeros_(m.bias)
 
+    # Every network's output is returned in fp32 (.float(): a no-op in fp32), so that under
+    # --bf16 only the networks' insides are bf16 and the latents, two-hot decoding, log-probs,
+    # losses and the planner's arithmetic are fp32.
     def encode(self, obs):
-        return self.encoder(obs)
+        return self.encoder(obs).float()
 
     def next(self, z, a):
-        return self.dynamics(torch.cat([z, a], -1))
+        return self.dynamics(torch.cat([z, a], -1)).float()
 
     def reward(self, z, a):
         """Reward logits (..., num_bins)."""
-        return self.reward_head(torch.cat([z, a], -1))
+        return self.reward_head(torch.cat([z, a], -1)).float()
 
     def termination(self, z):
         """Termination logit (..., 1) of the latent state reached."""
-        return self.termination_head(z)
+        return self.termination_head(z).float()
 
     def pi(self, z):
         """Policy prior: (sampled action, mean action, entropy term), actions tanh-squashed.
@@ -383,7 +406,7 @@ class WorldModel(nn.Module):
         (the paper's squashed log-probability is not what the official policy loss uses; the
         official code writes it as -log_prob * scaled / (log_prob + 1e-8), which differs from
         this by a relative 1e-8 / |log_prob|)."""
-        mean, log_std = self.pi_head(z).chunk(2, -1)
+        mean, log_std = self.pi_head(z).float().chunk(2, -1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
             torch.tanh(log_std) + 1)  # smoothly into [log_std_min, log_std_max]
         eps = torch.randn_like(mean)
@@ -399,7 +422,7 @@ class WorldModel(nn.Module):
         net = self.target_qs if target else self.qs
         heads = None if kind == "all" or self.num_q == 2 else torch.randperm(
             self.num_q, device=x.device)[:2]
-        out = net(x.reshape(-1, x.shape[-1]), heads, detach).unflatten(1, lead)
+        out = net(x.reshape(-1, x.shape[-1]), heads, detach).float().unflatten(1, lead)
         if kind == "all":
             return out
         v = two_hot_inv(out, self.bins)
@@ -453,12 +476,40 @@ class TDMPC2:
         # one is still run ("probe") after probe_in more calls, to notice a freer CPU
         self.iter_seconds: float | None = None
         self.probe_every = self.probe_in = 8
+        # --bf16: planning and acting use a bf16 copy of the weights, refreshed when they have
+        # changed (under inference mode autocast would cast every weight at every use)
+        self.version, self._bf16_model, self._bf16_version = 0, None, -1
+
+    def acting_model(self) -> WorldModel:
+        """The model that plans and acts: the model itself, or under --bf16 its bf16 copy (the
+        bins stay fp32), refreshed after updates and loads."""
+        if not self.a.bf16:
+            return self.model
+        if self._bf16_version != self.version:
+            # ordinary tensors even when called from plan(): inference tensors cannot be
+            # refreshed in place later
+            with torch.inference_mode(False), torch.no_grad():
+                if self._bf16_model is None:
+                    self._bf16_model = copy.deepcopy(self.model).to(torch.bfloat16).eval()
+                    for p in self._bf16_model.parameters():
+                        p.grad = None
+                        p.requires_grad_(False)
+                for dst, src in zip(self._bf16_model.parameters(), self.model.parameters()):
+                    dst.copy_(src)
+                self._bf16_model.bins = self.model.bins
+            self._bf16_version = self.version
+        return self._bf16_model
+
+    def autocast(self):
+        """--bf16: the matrix work in bf16 (torch.autocast; a no-op context without it)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.a.bf16)
 
     # --- learning ---
     def world_model_loss(self, batch):
         """The world model's loss on a batch of sub-trajectories: obs (H+1, B, D), action
         (H, B, A), reward and terminated (H, B, 1). Returns (total, its parts, the latent
-        rollout (H+1, B, L)); leaves the model in training mode."""
+        rollout (H+1, B, L)); leaves the model in training mode. Under --bf16 it runs inside
+        self.autocast()."""
         a, m = self.a, self.model
         obs, action, reward, terminated = batch
         H = a.horizon
@@ -503,13 +554,15 @@ class TDMPC2:
         """One gradient step of the world model and one of the policy prior on a batch of
         sub-trajectories (see world_model_loss)."""
         a, m = self.a, self.model
-        total, parts, zs = self.world_model_loss(batch)
+        with self.autocast():  # the backward passes run outside, as autocast wants
+            total, parts, zs = self.world_model_loss(batch)
         self.optim.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = nn.utils.clip_grad_norm_(m.parameters(), a.grad_clip_norm)
         self.optim.step()
 
-        pi_loss, entropy = self.policy_loss(zs.detach())
+        with self.autocast():
+            pi_loss, entropy = self.policy_loss(zs.detach())
         pi_loss.backward()
         nn.utils.clip_grad_norm_(m.pi_head.parameters(), a.grad_clip_norm)
         self.pi_optim.step()
@@ -518,6 +571,7 @@ class TDMPC2:
         self.pi_optim.zero_grad(set_to_none=True)
         m.soft_update_target(a.tau)
         m.eval()
+        self.version += 1
         return {**{k: v.detach() for k, v in parts.items()}, "total_loss": total.detach(),
                 "pi_loss": pi_loss.detach(), "grad_norm": grad_norm.detach(),
                 "pi_scale": self.scale.value.clone(), "entropy": entropy.detach().mean()}
@@ -526,7 +580,7 @@ class TDMPC2:
     def estimate_value(self, z, actions):
         """Return of each action sequence (N samples) in the model: discounted predicted rewards
         until a predicted termination, then the value of the policy prior (two Q heads)."""
-        a, m = self.a, self.model
+        a, m = self.a, self.acting_model()
         G, discount = 0.0, 1.0
         alive = torch.ones(z.shape[0], 1, device=z.device)
         for t in range(a.horizon):
@@ -541,57 +595,58 @@ class TDMPC2:
     def plan(self, obs: np.ndarray, t0: bool, eval_mode: bool) -> tuple[np.ndarray, int]:
         """MPPI in latent space (official: elites, temperature, warm start from the previous
         mean shifted by one step). Returns the action in [-1, 1] and the iterations run."""
-        a, m = self.a, self.model
+        a, m = self.a, self.acting_model()
         start = time.perf_counter()
         deadline = None if a.plan_deadline_ms is None else a.plan_deadline_ms / 1000.0
         H, S, P, A = a.horizon, a.num_samples, a.num_pi_trajs, self.act_dim
-        z = m.encode(torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0))
-        actions = torch.empty(H, S, A, device=self.device)
-        if P > 0:  # sequences of the policy prior, rolled out in the model
-            zp = z.expand(P, -1)
-            for t in range(H):
-                actions[t, :P] = m.pi(zp)[0]
-                if t < H - 1:
-                    zp = m.next(zp, actions[t, :P])
-        mean = torch.zeros(H, A, device=self.device)
-        std = torch.full((H, A), a.max_std, device=self.device)
-        if not t0:
-            mean[:-1] = self.prev_mean[1:]  # warm start
-        z = z.expand(S, -1)
-        done, probe = 0, False
-        for _ in range(a.iterations):
-            if deadline is not None and self.iter_seconds is not None and (
-                    time.perf_counter() - start + self.iter_seconds > deadline):
-                if done > 0 or self.probe_in > 0:  # the next iteration would be late: stop
-                    self.probe_in -= done == 0
-                    break
-                probe = True  # none has fit for a while: run one to re-measure (see below)
-            t_iter = time.perf_counter()
-            noise = torch.randn(H, S - P, A, device=self.device)
-            actions[:, P:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
-            value = self.estimate_value(z, actions).nan_to_num(0)
-            elite = torch.topk(value.squeeze(1), a.num_elites).indices
-            elite_value, elite_actions = value[elite], actions[:, elite]
-            score = torch.exp(a.temperature * (elite_value - elite_value.max()))
-            score = score / score.sum()
-            mean = (score.unsqueeze(0) * elite_actions).sum(1)
-            std = ((score.unsqueeze(0) * (elite_actions - mean.unsqueeze(1)) ** 2).sum(1)
-                   .sqrt().clamp(a.min_std, a.max_std))
-            done += 1
-            if deadline is not None:  # measure the iteration (CUDA: wait for it to finish)
-                if self.device.type == "cuda":
-                    torch.cuda.synchronize()
-                dt = time.perf_counter() - t_iter  # estimate: up at once, down slowly
-                self.iter_seconds = dt if self.iter_seconds is None else max(
-                    dt, 0.9 * self.iter_seconds + 0.1 * dt)
-        if done == 0:  # no iteration fits the budget: the policy prior's action
-            sample, prior_mean, _ = m.pi(z[:1])
-            action = prior_mean[0] if eval_mode else sample[0]
-        else:  # one elite sequence drawn by score; its first action
-            pick = torch.multinomial(score.squeeze(1), 1)
-            action = elite_actions[0, pick[0]]
-            if not eval_mode:  # exploration noise of the final std
-                action = (action + std[0] * torch.randn(A, device=self.device)).clamp(-1, 1)
+        with self.autocast():  # under --bf16: casts the inputs (the weights are bf16 already)
+            z = m.encode(torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0))
+            actions = torch.empty(H, S, A, device=self.device)
+            if P > 0:  # sequences of the policy prior, rolled out in the model
+                zp = z.expand(P, -1)
+                for t in range(H):
+                    actions[t, :P] = m.pi(zp)[0]
+                    if t < H - 1:
+                        zp = m.next(zp, actions[t, :P])
+            mean = torch.zeros(H, A, device=self.device)
+            std = torch.full((H, A), a.max_std, device=self.device)
+            if not t0:
+                mean[:-1] = self.prev_mean[1:]  # warm start
+            z = z.expand(S, -1)
+            done, probe = 0, False
+            for _ in range(a.iterations):
+                if deadline is not None and self.iter_seconds is not None and (
+                        time.perf_counter() - start + self.iter_seconds > deadline):
+                    if done > 0 or self.probe_in > 0:  # the next iteration would be late: stop
+                        self.probe_in -= done == 0
+                        break
+                    probe = True  # none has fit for a while: run one to re-measure (see below)
+                t_iter = time.perf_counter()
+                noise = torch.randn(H, S - P, A, device=self.device)
+                actions[:, P:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
+                value = self.estimate_value(z, actions).nan_to_num(0)
+                elite = torch.topk(value.squeeze(1), a.num_elites).indices
+                elite_value, elite_actions = value[elite], actions[:, elite]
+                score = torch.exp(a.temperature * (elite_value - elite_value.max()))
+                score = score / score.sum()
+                mean = (score.unsqueeze(0) * elite_actions).sum(1)
+                std = ((score.unsqueeze(0) * (elite_actions - mean.unsqueeze(1)) ** 2).sum(1)
+                       .sqrt().clamp(a.min_std, a.max_std))
+                done += 1
+                if deadline is not None:  # measure the iteration (CUDA: wait for it to finish)
+                    if self.device.type == "cuda":
+                        torch.cuda.synchronize()
+                    dt = time.perf_counter() - t_iter  # estimate: up at once, down slowly
+                    self.iter_seconds = dt if self.iter_seconds is None else max(
+                        dt, 0.9 * self.iter_seconds + 0.1 * dt)
+            if done == 0:  # no iteration fits the budget: the policy prior's action
+                sample, prior_mean, _ = m.pi(z[:1])
+                action = prior_mean[0] if eval_mode else sample[0]
+            else:  # one elite sequence drawn by score; its first action
+                pick = torch.multinomial(score.squeeze(1), 1)
+                action = elite_actions[0, pick[0]]
+                if not eval_mode:  # exploration noise of the final std
+                    action = (action + std[0] * torch.randn(A, device=self.device)).clamp(-1, 1)
         self.prev_mean.copy_(mean)
         action = action.cpu().numpy()  # the one host sync
         if probe:  # a probe that was late doubles the wait for the next one (at most 1024 calls)
@@ -603,9 +658,11 @@ class TDMPC2:
     @torch.inference_mode()
     def act_prior(self, obs: np.ndarray, eval_mode: bool) -> np.ndarray:
         """--no-mpc: the policy prior alone (its mean when evaluating)."""
-        z = self.model.encode(torch.as_tensor(obs, dtype=torch.float32,
-                                             device=self.device).unsqueeze(0))
-        sample, mean, _ = self.model.pi(z)
+        m = self.acting_model()
+        with self.autocast():
+            z = m.encode(torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+                         .unsqueeze(0))
+            sample, mean, _ = m.pi(z)
         return (mean if eval_mode else sample)[0].cpu().numpy()
 
     def state_dict(self) -> dict:
@@ -617,6 +674,7 @@ class TDMPC2:
         self.optim.load_state_dict(d["optim"])
         self.pi_optim.load_state_dict(d["pi_optim"])
         self.scale.value.copy_(d["scale"])
+        self.version += 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -795,6 +853,12 @@ def validate(args: Args) -> None:
         raise ValueError("--resume and --eval-checkpoint exclude each other")
     if args.cuda and not torch.cuda.is_available():
         raise ValueError("--cuda was given but CUDA is not available")
+    if args.bf16 and args.cuda and not torch.cuda.is_bf16_supported():
+        raise ValueError("--bf16: this GPU does not support bf16; drop --bf16")
+    if args.bf16 and not args.cuda and not cpu_bf16_units():
+        raise ValueError("--bf16: this CPU has no bf16 matrix units (no amx_bf16, avx512_bf16 "
+                         "or bf16 in /proc/cpuinfo), so bf16 would be slower than fp32; drop "
+                         "--bf16")
     args.env.validate()
 
 
@@ -851,8 +915,9 @@ def evaluate(args: Args, device) -> None:
               flush=True)
         args.residual = saved.residual
     check_dims(ckpt, args, args.eval_checkpoint)
-    # the model and planner come from the checkpoint; the deadline follows the command line
-    saved.plan_deadline_ms, saved.mpc = args.plan_deadline_ms, args.mpc
+    # the model and planner come from the checkpoint; the deadline and --bf16 follow the command
+    # line
+    saved.plan_deadline_ms, saved.mpc, saved.bf16 = args.plan_deadline_ms, args.mpc, args.bf16
     agent = TDMPC2(ckpt["obs_dim"], ckpt["act_dim"], saved, device)
     agent.model.load_state_dict(ckpt["agent"]["model"])
     env = make_env(args)
@@ -934,7 +999,8 @@ def main() -> None:
             ckpt = load_checkpoint(args.resume, device)
             # the run's own settings come from the checkpoint; only these follow the command line
             keep = {k: getattr(args, k) for k in ("total_episodes", "threads", "cuda", "save_model",
-                                                   "capture_video", "resume", "plan_deadline_ms")}
+                                                   "capture_video", "resume", "plan_deadline_ms",
+                                                   "bf16")}
             args = dataclasses.replace(dataclass_from(Args, ckpt["args"]), **keep)
             resolve(args)  # a --real run keeps its default deadline
             check_dims(ckpt, args, args.resume)
@@ -976,7 +1042,8 @@ def main() -> None:
         writer.add_text("hyperparameters", envs.hparams_table(args))
     print(f"{run_name}: {sum(p.numel() for p in agent.model.parameters() if p.requires_grad):,} "
           f"learnable parameters, discount {args.discount:.3f}, {args.seed_steps} seed steps, "
-          f"planning deadline {args.plan_deadline_ms or 'none'} ms", flush=True)
+          f"planning deadline {args.plan_deadline_ms or 'none'} ms"
+          f"{', bf16 matrix work' if args.bf16 else ''}", flush=True)
 
     def checkpoint() -> None:
         if not args.save_model:

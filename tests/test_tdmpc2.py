@@ -204,6 +204,71 @@ def test_world_model_gradient_norm_and_clip_see_only_its_own_gradients():
     assert all(p.grad is None for p in agent.model.pi_head.parameters())
 
 
+# --- --bf16 -------------------------------------------------------------------------------
+def fixed_batches(n, H=3, B=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [(torch.rand(H + 1, B, 75, generator=g), torch.rand(H, B, 2, generator=g) * 2 - 1,
+             torch.randn(H, B, 1, generator=g), (torch.rand(H, B, 1, generator=g) < 0.1).float())
+            for _ in range(n)]
+
+
+def bf16_agent(bf16: bool, **kw):
+    torch.manual_seed(0)
+    a = small_args(batch_size=16, **kw)
+    a.bf16 = bf16  # after validate: the in-process checks run on any CPU (emulated without units)
+    return tdmpc2.TDMPC2(75, 2, a, torch.device("cpu"))
+
+
+def test_bf16_losses_track_fp32_on_fixed_batches():
+    """40 updates on the same 4 fixed batches from the same initialisation: every loss of the
+    bf16 update within 2% (+ 1e-3) of the fp32 one at every update; weights and optimiser state
+    stay fp32, and bf16 really ran (the losses are not bit-identical)."""
+    batches = fixed_batches(4)
+    runs = {}
+    for bf16 in (False, True):
+        agent = bf16_agent(bf16)
+        runs[bf16] = [agent.update(batches[i % 4]) for i in range(40)]
+        assert all(p.dtype == torch.float32 for p in agent.model.parameters())
+        assert all(v.dtype == torch.float32 for st in agent.optim.state.values()
+                   for v in st.values() if torch.is_tensor(v) and v.numel() > 1)
+    for k in ("consistency_loss", "reward_loss", "value_loss", "termination_loss", "total_loss",
+              "pi_loss"):
+        f = torch.stack([m[k] for m in runs[False]])
+        b = torch.stack([m[k] for m in runs[True]])
+        assert torch.all((b - f).abs() <= 2e-2 * f.abs() + 1e-3), (k, (b - f).abs().max())
+    assert not torch.equal(torch.stack([m["total_loss"] for m in runs[False]]),
+                           torch.stack([m["total_loss"] for m in runs[True]]))
+
+
+def test_bf16_planner_uses_a_refreshed_bf16_copy():
+    agent = bf16_agent(True)
+    obs = np.random.default_rng(0).random(75).astype(np.float32)
+    a, iters = agent.plan(obs, t0=True, eval_mode=False)
+    assert iters == 6 and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+    copy = agent.acting_model()
+    assert copy.encoder[0].weight.dtype == torch.bfloat16 and copy.bins.dtype == torch.float32
+    agent.update(fixed_batches(1)[0])  # the weights change: the copy follows
+    for dst, src in zip(agent.acting_model().parameters(), agent.model.parameters()):
+        assert torch.equal(dst, src.to(torch.bfloat16))
+    fp32 = bf16_agent(False)
+    assert fp32.acting_model() is fp32.model
+
+
+def test_bf16_flag_runs_updates_or_refuses_in_one_line(tmp_path):
+    p = run(tmp_path, "--bf16", "--total-episodes", "3", *TINY)
+    if not tdmpc2.cpu_bf16_units():  # no bf16 matrix units: refused before anything starts
+        assert p.returncode != 0 and p.stderr.strip().startswith("error: --bf16")
+        assert len(p.stderr.strip().splitlines()) == 1 and not os.path.exists(tmp_path / "runs")
+        return
+    assert p.returncode == 0, p.stderr
+    assert "bf16 matrix work" in p.stdout and "warm-up done" in p.stdout
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["updates"] == ck["global_step"] > 40 and ck["args"]["bf16"] is True
+    assert all(v.dtype == torch.float32 for v in ck["agent"]["model"].values()
+               if v.is_floating_point())
+
+
 # --- the planner ----------------------------------------------------------------------------
 def known_model_agent(target, **kw):
     """A world model whose reward is known: r = -|a - target|_1, the latent never changes,
