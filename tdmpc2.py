@@ -24,6 +24,10 @@ Differences from the official code, all forced by this task or made for the CPU:
   (per-iteration time measured online); an action is always returned, at worst the policy
   prior's. --real uses it by default (15 ms of the 20 ms control period). Calls over the budget
   are counted (charts/deadline_misses) with the latency (charts/plan_ms_median, _p99).
+- --bf16 (off by default): the matrix work of updates and planning in bf16 (autocast; the
+  planner uses a bf16 copy of the weights, refreshed after updates), weights, optimiser state,
+  losses and the two-hot / symlog arithmetic in fp32. Refused on a CPU without bf16 matrix units
+  (AMX / AVX512-BF16), where bf16 would only be emulated.
 - For the CPU: Mish and SimNorm are written out (the same functions; aten::mish and a softmax
   over groups of 8 are 2-5x slower there); acting runs in inference mode with no host
   sync but the returned action.
@@ -181,7 +185,7 @@ class Args:
     bf16: bool = False
     """mixed precision: the matrix work of updates and planning in bf16 (autocast); weights,
     optimiser state, losses and the two-hot / symlog arithmetic stay fp32. On a CPU it needs bf16
-    matrix units (AMX or AVX512-BF16; refused without them, where it would be slower)"""
+    matrix units (AMX or AVX512-BF16; refused without them, where bf16 is only emulated)"""
 
 
 def obs_dim_of(cfg: envs.EnvConfig) -> int:
@@ -857,8 +861,7 @@ def validate(args: Args) -> None:
         raise ValueError("--bf16: this GPU does not support bf16; drop --bf16")
     if args.bf16 and not args.cuda and not cpu_bf16_units():
         raise ValueError("--bf16: this CPU has no bf16 matrix units (no amx_bf16, avx512_bf16 "
-                         "or bf16 in /proc/cpuinfo), so bf16 would be slower than fp32; drop "
-                         "--bf16")
+                         "or bf16 in /proc/cpuinfo), so bf16 would only be emulated; drop --bf16")
     args.env.validate()
 
 

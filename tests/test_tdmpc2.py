@@ -3,6 +3,7 @@ episode buffer), the planner on a world model of known reward, and end-to-end ru
 model (20-step episodes, 40 warm-up steps) that really update."""
 from __future__ import annotations
 
+import copy
 import glob
 import os
 import re
@@ -185,7 +186,7 @@ def test_world_model_gradient_norm_and_clip_see_only_its_own_gradients():
     batch = (torch.rand(H + 1, B, 75, generator=g), torch.rand(H, B, 2, generator=g) * 2 - 1,
              torch.randn(H, B, 1, generator=g), (torch.rand(H, B, 1, generator=g) < 0.2).float())
     agent.update(batch)
-    ref = tdmpc2.copy.deepcopy(agent)
+    ref = copy.deepcopy(agent)
     for p in ref.model.parameters():
         p.grad = None
     rng = torch.get_rng_state()
@@ -245,13 +246,22 @@ def test_bf16_planner_uses_a_refreshed_bf16_copy():
     obs = np.random.default_rng(0).random(75).astype(np.float32)
     a, iters = agent.plan(obs, t0=True, eval_mode=False)
     assert iters == 6 and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
-    copy = agent.acting_model()
-    assert copy.encoder[0].weight.dtype == torch.bfloat16 and copy.bins.dtype == torch.float32
+    shadow = agent.acting_model()
+    assert shadow.encoder[0].weight.dtype == torch.bfloat16 and shadow.bins.dtype == torch.float32
     agent.update(fixed_batches(1)[0])  # the weights change: the copy follows
     for dst, src in zip(agent.acting_model().parameters(), agent.model.parameters()):
         assert torch.equal(dst, src.to(torch.bfloat16))
     fp32 = bf16_agent(False)
     assert fp32.acting_model() is fp32.model
+
+
+def test_bf16_is_refused_on_a_cpu_without_bf16_units(monkeypatch):
+    monkeypatch.setattr(tdmpc2, "cpu_bf16_units", lambda: [])
+    with pytest.raises(ValueError, match=r"^--bf16: this CPU has no bf16 matrix units"):
+        tdmpc2.validate(tdmpc2.Args(model_size=1, bf16=True))
+    tdmpc2.validate(tdmpc2.Args(model_size=1))  # fp32 is fine there
+    monkeypatch.setattr(tdmpc2, "cpu_bf16_units", lambda: ["amx_bf16"])
+    tdmpc2.validate(tdmpc2.Args(model_size=1, bf16=True))
 
 
 def test_bf16_flag_runs_updates_or_refuses_in_one_line(tmp_path):
