@@ -3,6 +3,7 @@ episode buffer), the planner on a world model of known reward, and end-to-end ru
 model (20-step episodes, 40 warm-up steps) that really update."""
 from __future__ import annotations
 
+import copy
 import glob
 import os
 import re
@@ -144,6 +145,138 @@ def test_buffer_samples_never_cross_an_episode_boundary():
     last = {2: 25, 3: 7, 4: 30}
     torch.testing.assert_close(term[..., 0], (i[1:] == torch.tensor(
         [last[int(e)] for e in ep[0]])).float())
+
+
+# --- the update, as the official code computes it ------------------------------------------
+def test_policy_entropy_term_is_the_official_scaled_entropy():
+    """The policy loss's entropy term: minus the action size (2) times the Gaussian
+    log-probability of the pre-squash sample, without the tanh correction."""
+    torch.manual_seed(0)
+    m = tdmpc2.WorldModel(75, 2, small_args())
+    last = m.pi_head[-1]  # known outputs: mean (0.3, -0.5), raw log-std (0, 0.4)
+    torch.nn.init.zeros_(last.weight)
+    last.bias.data = torch.tensor([0.3, -0.5, 0.0, 0.4])
+    z = m.encode(torch.rand(6, 75))
+    torch.manual_seed(1)
+    eps = torch.randn(6, 2).double()  # the noise m.pi draws after the same seed
+    torch.manual_seed(1)
+    action, mean_action, entropy = m.pi(z)
+    # log std squashed into [-10, 2]: -10 + 6 (tanh(raw) + 1)
+    log_std = torch.tensor([-10 + 6 * (np.tanh(0.0) + 1), -10 + 6 * (np.tanh(0.4) + 1)],
+                           dtype=torch.float64)
+    mean = torch.tensor([0.3, -0.5], dtype=torch.float64)
+    log_n = (-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1, keepdim=True)
+    torch.testing.assert_close(entropy.double(), -2 * log_n, rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(action.double(), torch.tanh(mean + eps * log_std.exp()))
+    torch.testing.assert_close(mean_action.double(), torch.tanh(mean).expand(6, 2))
+    # the tanh correction would change it by sum log(1 - a^2): -0.24 to -0.42 here
+    assert (torch.log(1 - action.pow(2)).sum(-1) < -0.2).all()
+
+
+def test_world_model_gradient_norm_and_clip_see_only_its_own_gradients():
+    """After two updates the logged (and clipped) world-model gradient norm is the norm of the
+    world-model loss's own gradients, computed separately on a copy; a leftover of the policy's
+    gradients would show (entropy coefficient 1: the policy's gradients are large; clip 1: the
+    clip acts)."""
+    torch.manual_seed(0)
+    agent = tdmpc2.TDMPC2(75, 2, small_args(entropy_coef=1.0, grad_clip_norm=1.0),
+                          torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    H, B = 3, 16
+    batch = (torch.rand(H + 1, B, 75, generator=g), torch.rand(H, B, 2, generator=g) * 2 - 1,
+             torch.randn(H, B, 1, generator=g), (torch.rand(H, B, 1, generator=g) < 0.2).float())
+    agent.update(batch)
+    ref = copy.deepcopy(agent)
+    for p in ref.model.parameters():
+        p.grad = None
+    rng = torch.get_rng_state()
+    ref.world_model_loss(batch)[0].backward()  # the same random draws as the update below
+    own = {n: p.grad for n, p in ref.model.named_parameters() if p.grad is not None}
+    assert not any(n.startswith("pi_head") for n in own)
+    own_norm = torch.sqrt(sum(v.pow(2).sum() for v in own.values())).item()
+    assert own_norm > 2  # so the clip at 1 acts
+    torch.set_rng_state(rng)
+    metrics = agent.update(batch)
+    assert metrics["grad_norm"].item() == pytest.approx(own_norm, rel=1e-5)
+    scale = 1.0 / (own_norm + 1e-6)  # clip_grad_norm_'s factor
+    for n, p in agent.model.named_parameters():  # the world model's clipped gradients
+        if n in own:
+            torch.testing.assert_close(p.grad, own[n] * scale, rtol=1e-4, atol=1e-9)
+    assert all(p.grad is None for p in agent.model.pi_head.parameters())
+
+
+# --- --bf16 -------------------------------------------------------------------------------
+def fixed_batches(n, H=3, B=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [(torch.rand(H + 1, B, 75, generator=g), torch.rand(H, B, 2, generator=g) * 2 - 1,
+             torch.randn(H, B, 1, generator=g), (torch.rand(H, B, 1, generator=g) < 0.1).float())
+            for _ in range(n)]
+
+
+def bf16_agent(bf16: bool, **kw):
+    torch.manual_seed(0)
+    a = small_args(batch_size=16, **kw)
+    a.bf16 = bf16  # after validate: the in-process checks run on any CPU (emulated without units)
+    return tdmpc2.TDMPC2(75, 2, a, torch.device("cpu"))
+
+
+def test_bf16_losses_track_fp32_on_fixed_batches():
+    """40 updates on the same 4 fixed batches from the same initialisation: every loss of the
+    bf16 update within 2% (+ 1e-3) of the fp32 one at every update; weights and optimiser state
+    stay fp32, and bf16 really ran (the losses are not bit-identical)."""
+    batches = fixed_batches(4)
+    runs = {}
+    for bf16 in (False, True):
+        agent = bf16_agent(bf16)
+        runs[bf16] = [agent.update(batches[i % 4]) for i in range(40)]
+        assert all(p.dtype == torch.float32 for p in agent.model.parameters())
+        assert all(v.dtype == torch.float32 for st in agent.optim.state.values()
+                   for v in st.values() if torch.is_tensor(v) and v.numel() > 1)
+    for k in ("consistency_loss", "reward_loss", "value_loss", "termination_loss", "total_loss",
+              "pi_loss"):
+        f = torch.stack([m[k] for m in runs[False]])
+        b = torch.stack([m[k] for m in runs[True]])
+        assert torch.all((b - f).abs() <= 2e-2 * f.abs() + 1e-3), (k, (b - f).abs().max())
+    assert not torch.equal(torch.stack([m["total_loss"] for m in runs[False]]),
+                           torch.stack([m["total_loss"] for m in runs[True]]))
+
+
+def test_bf16_planner_uses_a_refreshed_bf16_copy():
+    agent = bf16_agent(True)
+    obs = np.random.default_rng(0).random(75).astype(np.float32)
+    a, iters = agent.plan(obs, t0=True, eval_mode=False)
+    assert iters == 6 and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+    shadow = agent.acting_model()
+    assert shadow.encoder[0].weight.dtype == torch.bfloat16 and shadow.bins.dtype == torch.float32
+    agent.update(fixed_batches(1)[0])  # the weights change: the copy follows
+    for dst, src in zip(agent.acting_model().parameters(), agent.model.parameters()):
+        assert torch.equal(dst, src.to(torch.bfloat16))
+    fp32 = bf16_agent(False)
+    assert fp32.acting_model() is fp32.model
+
+
+def test_bf16_is_refused_on_a_cpu_without_bf16_units(monkeypatch):
+    monkeypatch.setattr(tdmpc2, "cpu_bf16_units", lambda: [])
+    with pytest.raises(ValueError, match=r"^--bf16: this CPU has no bf16 matrix units"):
+        tdmpc2.validate(tdmpc2.Args(model_size=1, bf16=True))
+    tdmpc2.validate(tdmpc2.Args(model_size=1))  # fp32 is fine there
+    monkeypatch.setattr(tdmpc2, "cpu_bf16_units", lambda: ["amx_bf16"])
+    tdmpc2.validate(tdmpc2.Args(model_size=1, bf16=True))
+
+
+def test_bf16_flag_runs_updates_or_refuses_in_one_line(tmp_path):
+    p = run(tmp_path, "--bf16", "--total-episodes", "3", *TINY)
+    if not tdmpc2.cpu_bf16_units():  # no bf16 matrix units: refused before anything starts
+        assert p.returncode != 0 and p.stderr.strip().startswith("error: --bf16")
+        assert len(p.stderr.strip().splitlines()) == 1 and not os.path.exists(tmp_path / "runs")
+        return
+    assert p.returncode == 0, p.stderr
+    assert "bf16 matrix work" in p.stdout and "warm-up done" in p.stdout
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["updates"] == ck["global_step"] > 40 and ck["args"]["bf16"] is True
+    assert all(v.dtype == torch.float32 for v in ck["agent"]["model"].values()
+               if v.is_floating_point())
 
 
 # --- the planner ----------------------------------------------------------------------------
