@@ -14,6 +14,7 @@ bicycle model, the sampler and update, and the baseline script. numpy only.
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -536,7 +537,14 @@ class MPPI:
 # `python mppi.py`: the non-learning baseline, logged like the learners
 # ---------------------------------------------------------------------------------------------
 def _baseline_args():
+    import tyro
+
     from envs import EnvConfig, RealCarConfig  # imported here: envs imports this module
+
+    @dataclass
+    class BaselineEnvConfig(EnvConfig):
+        # the baseline drives the full command itself: it has no residual to scale
+        residual_scale: tyro.conf.Suppress[float] = 1.0
 
     @dataclass
     class Args:
@@ -553,8 +561,10 @@ def _baseline_args():
         real: bool = False
         """drive the physical car instead of the simulator"""
         capture_video: bool = False
-        """record videos of the simulated car (runs/{run_name}/videos)"""
-        env: EnvConfig = field(default_factory=EnvConfig)
+        """record every --video-every-th episode of the simulated car (runs/{run_name}/videos)"""
+        video_every: int = 25
+        """with --capture-video: record episodes 1, 1 + N, 1 + 2N, ..."""
+        env: EnvConfig = field(default_factory=BaselineEnvConfig)
         """the environment (the base / reset policy keeps its own temperature)"""
         real_car: RealCarConfig = field(default_factory=RealCarConfig)
         """the real car's devices (with --real)"""
@@ -601,8 +611,11 @@ def main() -> None:
     import envs
 
     args = tyro.cli(_baseline_args())
-    if args.total_episodes < 1:
-        sys.exit(f"error: --total-episodes must be >= 1, got {args.total_episodes}")
+    for name in ("total_episodes", "num_samples", "video_every"):  # named as the user typed them
+        if getattr(args, name) < 1:
+            sys.exit(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not (math.isfinite(args.temperature) and args.temperature > 0):
+        sys.exit(f"error: --temperature must be > 0, got {args.temperature}")
     try:
         planner = baseline_planner(args.env, args.temperature, args.num_samples, args.seed)
         env = envs.make(args.env, residual=False, real=args.real, real_car=args.real_car,
@@ -613,11 +626,13 @@ def main() -> None:
     np.random.seed(args.seed)
     run_name = f"{envs.env_id(args.real)}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if args.capture_video:
-        env = envs.record_video(env, f"runs/{run_name}/videos")
+        env = envs.record_video(env, f"runs/{run_name}/videos", args.video_every)
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     global_step, collisions, start, episode, lost = 0, 0, time.time(), 0, None
+    reset_driven = 0  # SPS counts episode steps (CleanRL's); driven_SPS adds the reset driving
+    ep_seconds, last_print = deque(maxlen=20), start  # the ETA: mean of the last 20 episodes
     try:
         obs, info = env.reset(seed=args.seed)
         for episode in range(1, args.total_episodes + 1):
@@ -627,7 +642,8 @@ def main() -> None:
             collisions += int(ep["collision"])
             if "episode_path" in info:
                 np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
-            sps = global_step / (time.time() - start)
+            now = time.time()
+            sps = global_step / max(now - start, 1e-9)
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
@@ -635,11 +651,17 @@ def main() -> None:
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             obs, info = env.reset()
+            reset_driven += info["reset_steps"]
             writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
-            left = (args.total_episodes - episode) * ep_len / max(sps, 1e-9)
+            now = time.time()  # the reset's driving counts in driven_SPS and in the ETA
+            driven_sps = (global_step + reset_driven) / max(now - start, 1e-9)
+            writer.add_scalar("charts/driven_SPS", driven_sps, global_step)
+            ep_seconds.append(now - last_print)
+            last_print = now
+            left = (args.total_episodes - episode) * np.mean(ep_seconds)
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {left / 60:.1f} min", flush=True)
+                  f"driven_SPS {driven_sps:.0f} ETA {left / 60:.1f} min", flush=True)
     except KeyboardInterrupt:
         print("interrupted: stopping the car", file=sys.stderr)
     except envs.RealCarUnavailable as e:  # a lost device (the car has braked)
@@ -652,6 +674,9 @@ def main() -> None:
         writer.close()
     if lost is not None:
         sys.exit(f"error: lost the car ({lost}) at episode {episode}: car stopped")
+    print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions in "
+          f"{(time.time() - start) / 60:.1f} min", flush=True)
+    print(envs.output_line(f"runs/{run_name}", videos=args.capture_video), flush=True)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,12 @@
 """PPO (Schulman et al. 2017) for the reset-free racing car, CleanRL style, in one file.
 
+    python ppo.py                      # PPO, the policy outputs the full command (w_b = 0)
+    python ppo.py --residual           # PPO (Residual): corrections on top of MPPI (w_b = 1)
+    python ppo.py --total-episodes 30 --num-steps 256   # the smallest run that updates (~1 min)
+
+An update needs --num-steps (2048) steps of whole episodes; early episodes end in the wall after
+about 20-25 steps, so the default rollout takes about 100 episodes to fill.
+
 The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.py:
 - Episodes are never cut: a rollout collects WHOLE episodes until it holds at least
   --num-steps transitions, then the learner updates while the car is paused (the paper's
@@ -23,6 +30,8 @@ import random
 import signal
 import sys
 import time
+from typing import Annotated
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,32 +43,40 @@ from torch.distributions.normal import Normal
 import envs
 
 ALGO = "ppo"
+SMALLEST_RUN = "python ppo.py --total-episodes 30 --num-steps 256"  # about 3 updates, ~1 min
 
 
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
+    """the name of this experiment (part of the run folder's name)"""
     seed: int = 1
-    """seed of the experiment (env i of --num-envs is seeded seed + i)"""
+    """seed of the experiment (car i of --num-envs gets seed + i)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """sets torch.backends.cudnn.deterministic"""
     cuda: bool = False
     """use CUDA (an error if it is not available)"""
     total_episodes: int = 200
-    """episodes to run (the paper's budget)"""
+    """episodes to run (the paper's budget); with --resume, the run's new total. The smallest run
+    that updates: --total-episodes 30 --num-steps 256"""
     residual: bool = False
-    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
+    """residual learning (w_b = 1, Eq. 3): the learner's action is a correction added to the MPPI
+    base action"""
     real: bool = False
     """drive the physical car instead of the simulator"""
     capture_video: bool = False
-    """record videos of the (first) simulated car (runs/{run_name}/videos)"""
+    """record every --video-every-th episode of the first simulated car (runs/{run_name}/videos)"""
+    video_every: int = 25
+    """with --capture-video: record episodes 1, 1 + N, 1 + 2N, ..."""
     save_model: bool = True
-    """write runs/{run_name}/checkpoint.pt after every episode"""
-    resume: str | None = None
-    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers)"""
-    eval_checkpoint: str | None = None
-    """evaluate this checkpoint's policy deterministically (no learning) and exit"""
+    """write runs/{run_name}/checkpoint.pt after every episode (needed for --resume)"""
+    resume: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """continue the run of this checkpoint (same run folder, counters, rollout, normalisers); the
+    run's settings come from the checkpoint, only --total-episodes, --threads, --cuda,
+    --capture-video and --save-model/--no-save-model are taken from the command line"""
+    eval_checkpoint: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """evaluate this checkpoint's policy deterministically (no exploration noise, no learning) and
+    exit"""
     eval_episodes: int = 10
     """episodes of --eval-checkpoint"""
     threads: int = 1
@@ -99,7 +116,7 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """global gradient-norm clip"""
-    target_kl: float | None = None
+    target_kl: Annotated[float | None, tyro.conf.arg(metavar="FLOAT")] = None
     """stop an update's epochs early once the approximate KL exceeds this (None: never)"""
     norm_obs: bool = True
     """normalise observations by a running mean / variance (clipped to +-10)"""
@@ -242,21 +259,33 @@ def dataclass_from(cls, d: dict):
     return cls(**kw)
 
 
+def unreadable(path: str) -> str:
+    """Why torch.load failed on ``path``, in the user's terms (not torch's internals)."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        return f"{path} is empty, not a checkpoint"
+    if head == b"PK\x03\x04" and not zipfile.is_zipfile(path):  # torch.save writes a zip
+        return f"{path} is truncated (an interrupted copy or a full disk?), not a whole checkpoint"
+    return f"{path} is not a checkpoint of this project"
+
+
 def load_checkpoint(path: str, device) -> dict:
     """Load one of this script's checkpoints; raise ValueError (one line) for anything else."""
     if not os.path.isfile(path):
         raise ValueError(f"checkpoint {path} does not exist")
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # not a torch file, truncated, foreign pickle...
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    except Exception:  # not a torch file, truncated, foreign pickle...
+        raise ValueError(unreadable(path)) from None
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
-        raise ValueError(f"{path} is not a checkpoint of this repo's scripts")
+        raise ValueError(f"{path} is not a checkpoint of this project")
     if ckpt["algo"] != ALGO:
-        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not {ALGO}")
+        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not a {ALGO} one")
     missing = {"agent", "optimizer", "obs_rms", "return_rms", "args", "obs_dim", "act_dim"} - set(ckpt)
     if missing:
-        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}")
+        raise ValueError(f"{path} is not a complete {ALGO} checkpoint (it lacks "
+                         f"{', '.join(sorted(missing))})")
     return ckpt
 
 
@@ -354,7 +383,7 @@ def ppo_update(agent, optimizer, rollout, args, device) -> dict:
 def validate(args: Args) -> None:
     """Refuse settings that make no sense, with one line, before any env or device is built."""
     for name in ("total_episodes", "eval_episodes", "num_envs", "num_steps", "minibatch_size",
-                 "update_epochs", "hidden_dim"):
+                 "update_epochs", "hidden_dim", "video_every"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("learning_rate", "clip_coef", "max_grad_norm"):
@@ -421,7 +450,7 @@ def evaluate(args: Args, device) -> None:
     env = make_envs(args)[0]
     run_name = f"{ckpt['run_name']}_eval"
     if args.capture_video:
-        env = envs.record_video(env, f"runs/{run_name}/videos")
+        env = envs.record_video(env, f"runs/{run_name}/videos", args.video_every)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
@@ -459,6 +488,7 @@ def evaluate(args: Args, device) -> None:
     if returns:
         print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
               f"collisions {collisions}", flush=True)
+    print(envs.output_line(f"runs/{run_name}", videos=args.capture_video), flush=True)
 
 
 def main() -> None:
@@ -511,13 +541,14 @@ def main() -> None:
         global_step, episode = ckpt["global_step"], ckpt["episode"]
         collisions, updates, run_name = ckpt["collisions"], ckpt["updates"], ckpt["run_name"]
         set_rng_state(ckpt["rng"])
-        print(f"resuming {run_name} at episode {episode}, step {global_step} "
-              f"({sum(len(ep['rewards']) for ep in rollout)} rollout steps kept)", flush=True)
+        print(f"resuming runs/{run_name} at episode {episode}, step {global_step}: "
+              f"{sum(len(ep['rewards']) for ep in rollout)} rollout steps kept, {updates} updates",
+              flush=True)
     run_dir = f"runs/{run_name}"
     os.makedirs(f"{run_dir}/paths", exist_ok=True)
     ckpt_path = f"{run_dir}/checkpoint.pt"
     if args.capture_video:
-        cars[0] = envs.record_video(cars[0], f"{run_dir}/videos")
+        cars[0] = envs.record_video(cars[0], f"{run_dir}/videos", args.video_every)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
     if ckpt is None:
@@ -544,6 +575,17 @@ def main() -> None:
 
     ep: list = [None] * args.num_envs
     start, start_step, ep_lengths = time.time(), global_step, []
+    # SPS counts episode steps (CleanRL's meaning); driven_SPS adds the reset policy's driving
+    reset_driven = 0
+    # the ETA's window: from the end of the update before the last one (one whole rollout and
+    # its update), so that it follows the real rate of episodes and updates
+    eta_from, last_update_end = (start, episode), None
+    cannot_update = updates == 0 and args.num_steps > args.total_episodes * args.env.max_episode_steps
+    if cannot_update:
+        print(f"warning: this run cannot update: an update needs {args.num_steps} steps of whole "
+              f"episodes (--num-steps), and {args.total_episodes} episodes of at most "
+              f"{args.env.max_episode_steps} steps hold {args.total_episodes * args.env.max_episode_steps}; "
+              f"the smallest run that updates: {SMALLEST_RUN}", file=sys.stderr, flush=True)
     in_update, interrupted, lost = False, False, ""
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
         signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
@@ -566,6 +608,9 @@ def main() -> None:
                 rollout = []
                 in_update = False
                 update_seconds = time.time() - t0
+                if last_update_end is not None:
+                    eta_from = last_update_end
+                last_update_end = (time.time(), episode)
                 writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
                 writer.add_scalar("charts/update_seconds", update_seconds, global_step)
                 writer.add_scalar("charts/updates", updates, global_step)
@@ -573,6 +618,7 @@ def main() -> None:
                     writer.add_scalar(f"losses/{k}", v, global_step)
                 for i, env in enumerate(cars):
                     first, info = env.reset()
+                    reset_driven += info["reset_steps"]
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
                     running[i] = True
@@ -613,19 +659,32 @@ def main() -> None:
                 episode += 1
                 collisions += int(terminated)
                 ep_lengths.append(length)
-                sps = (global_step - start_step) / max(time.time() - start, 1e-9)
+                now = time.time()
+                sps = (global_step - start_step) / max(now - start, 1e-9)
+                driven_sps = (global_step - start_step + reset_driven) / max(now - start, 1e-9)
                 writer.add_scalar("charts/episodic_return", e["return"], global_step)
                 writer.add_scalar("charts/episodic_length", length, global_step)
                 writer.add_scalar("charts/collisions", collisions, global_step)
                 writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
+                writer.add_scalar("charts/driven_SPS", driven_sps, global_step)
                 if "episode_path" in info:
                     np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
-                left = (args.total_episodes - episode) * np.mean(ep_lengths) / max(sps, 1e-9)
+                left = ((args.total_episodes - episode) * (now - eta_from[0])
+                        / max(episode - eta_from[1], 1))
                 print(f"episode {episode}/{args.total_episodes} return {e['return']:.2f} "
                       f"length {length} collisions {collisions} SPS {sps:.0f} "
-                      f"ETA {left / 60:.1f} min", flush=True)
+                      f"driven_SPS {driven_sps:.0f} ETA {left / 60:.1f} min", flush=True)
+                if updates == 0 and len(ep_lengths) == 1 and not cannot_update:  # will it update?
+                    kept = sum(len(r["rewards"]) for r in rollout)
+                    expect = kept + (args.total_episodes - episode) * length
+                    if expect < args.num_steps:
+                        print(f"warning: at {length} steps per episode, the {args.total_episodes} "
+                              f"episodes collect about {expect} of the {args.num_steps} steps an "
+                              f"update needs (--num-steps): this run will likely end without an "
+                              f"update; the smallest run that updates: {SMALLEST_RUN}",
+                              file=sys.stderr, flush=True)
                 ep[i] = None
                 if episode >= args.total_episodes:
                     checkpoint()
@@ -635,6 +694,7 @@ def main() -> None:
                 else:
                     writer.add_scalar("charts/update_seconds", 0.0, global_step)
                     first, info = cars[i].reset()
+                    reset_driven += info["reset_steps"]
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
                 checkpoint()
@@ -659,6 +719,8 @@ def main() -> None:
         sys.exit(1 if lost else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates in {(time.time() - start) / 60:.1f} min", flush=True)
+    print(envs.output_line(run_dir, checkpoint=args.save_model, videos=args.capture_video),
+          flush=True)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@
     python sac.py --real --residual    # the physical car
     python sac.py --resume runs/<run>/checkpoint.pt
     python sac.py --eval-checkpoint runs/<run>/checkpoint.pt
+    python sac.py --total-episodes 40  # the smallest run that updates (~25 random episodes first)
 
 The paper's schedule (Sec. IV): the car drives a whole episode with the current policy and no
 learning; then, while it is paused, the learner does as many gradient updates as the episode had
@@ -21,6 +22,9 @@ import random
 import signal
 import sys
 import time
+import zipfile
+from collections import deque
+from typing import Annotated
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,38 +37,44 @@ from torch.utils.tensorboard import SummaryWriter
 import envs
 
 ALGO = "sac"
+SMALLEST_RUN = "python sac.py --total-episodes 40"  # updates from about episode 25 on
 
 
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
+    """the name of this experiment (part of the run folder's name)"""
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
     """sets torch.backends.cudnn.deterministic"""
     cuda: bool = False
-    """use CUDA (an error if it is requested but unavailable)"""
+    """use CUDA (an error if it is not available)"""
     total_episodes: int = 200
-    """episodes to train (the paper's budget); with --resume, the run's new total"""
+    """episodes to run (the paper's budget); with --resume, the run's new total. The smallest run
+    that updates: --total-episodes 40 (random warm-up: about 25)"""
     residual: bool = False
-    """residual learning (w_b = 1, Eq. 3): the actor outputs a correction to the MPPI base action"""
+    """residual learning (w_b = 1, Eq. 3): the learner's action is a correction added to the MPPI
+    base action"""
     real: bool = False
     """drive the physical car instead of the simulator"""
     capture_video: bool = False
-    """record videos of the simulated car (runs/{run_name}/videos)"""
+    """record every --video-every-th episode of the simulated car (runs/{run_name}/videos)"""
+    video_every: int = 25
+    """with --capture-video: record episodes 1, 1 + N, 1 + 2N, ..."""
     save_model: bool = True
     """write runs/{run_name}/checkpoint.pt after every episode (needed for --resume)"""
-    resume: str | None = None
+    resume: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
     """continue the run of this checkpoint (same run folder, counters, buffer); the run's
     settings come from the checkpoint, only --total-episodes, --threads, --cuda,
     --capture-video and --save-model/--no-save-model are taken from the command line"""
-    eval_checkpoint: str | None = None
-    """evaluate this checkpoint's policy deterministically (no noise, no learning) and exit"""
+    eval_checkpoint: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """evaluate this checkpoint's policy deterministically (no exploration noise, no learning) and
+    exit"""
     eval_episodes: int = 10
     """episodes of --eval-checkpoint"""
     threads: int = 1
-    """torch CPU threads (0 = torch's default)"""
+    """torch CPU threads (torch.set_num_threads; 0 = torch's default)"""
     env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
     """the environment"""
     real_car: envs.RealCarConfig = field(default_factory=envs.RealCarConfig)
@@ -223,25 +233,35 @@ def args_from_dict(d: dict) -> Args:
     return Args(**d)
 
 
+def unreadable(path: str) -> str:
+    """Why torch.load failed on ``path``, in the user's terms (not torch's internals)."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        return f"{path} is empty, not a checkpoint"
+    if head == b"PK\x03\x04" and not zipfile.is_zipfile(path):  # torch.save writes a zip
+        return f"{path} is truncated (an interrupted copy or a full disk?), not a whole checkpoint"
+    return f"{path} is not a checkpoint of this project"
+
+
 def load_checkpoint(path: str) -> dict:
     """Load and check a checkpoint of this script; one clear line (sys.exit) if it is not one."""
     if not os.path.isfile(path):
-        sys.exit(f"error: checkpoint {path!r} does not exist")
+        sys.exit(f"error: checkpoint {path} does not exist")
     try:  # tensors, numbers, strings and containers only: loading runs no pickled code
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same one line
-        first = (str(e).strip().splitlines() or [""])[0][:120]
-        sys.exit(f"error: cannot read checkpoint {path!r} ({type(e).__name__}: {first})")
+    except Exception:  # noqa: BLE001 - any unreadable file gets the same one line
+        sys.exit(f"error: {unreadable(path)}")
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
-        sys.exit(f"error: {path!r} is not a checkpoint of these scripts")
+        sys.exit(f"error: {path} is not a checkpoint of this project")
     if ckpt["algo"] != ALGO:
-        sys.exit(f"error: {path!r} is a {ckpt['algo']} checkpoint, not a {ALGO} one")
+        sys.exit(f"error: {path} is a {ckpt['algo']} checkpoint, not a {ALGO} one")
     try:
         ckpt["args"] = args_from_dict(ckpt["args"])
     except (TypeError, KeyError) as e:
-        sys.exit(f"error: the settings in {path!r} do not match this sac.py: {e}")
+        sys.exit(f"error: the settings in {path} do not match this sac.py: {e}")
     if ckpt["act_dim"] != ACT_DIM or ckpt["obs_dim"] != obs_dim_of(ckpt["args"].env):
-        sys.exit(f"error: {path!r} has inconsistent observation/action sizes")
+        sys.exit(f"error: {path} has inconsistent observation/action sizes")
     return ckpt
 
 
@@ -270,9 +290,9 @@ def check_args(args: Args) -> dict | None:
         sys.exit(f"error: {msg}")
 
     if args.resume and args.eval_checkpoint:
-        bad("use either --resume or --eval-checkpoint, not both")
+        bad("--resume and --eval-checkpoint exclude each other")
     for name in ("total_episodes", "eval_episodes", "buffer_size", "batch_size", "hidden_dim",
-                 "policy_frequency", "target_network_frequency"):
+                 "policy_frequency", "target_network_frequency", "video_every"):
         if getattr(args, name) < 1:
             bad(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("learning_starts", "threads"):
@@ -299,13 +319,13 @@ def check_args(args: Args) -> dict | None:
     if args.eval_checkpoint:
         ckpt = load_checkpoint(args.eval_checkpoint)
         if ckpt["obs_dim"] != obs_dim_of(args.env):
-            bad(f"{args.eval_checkpoint!r} was trained with observations of size {ckpt['obs_dim']}, "
-                f"but --env.history/--env.num-beams give {obs_dim_of(args.env)}")
+            bad(f"{args.eval_checkpoint} has observation/action size {ckpt['obs_dim']}/{ckpt['act_dim']}, "
+                f"the env has {obs_dim_of(args.env)}/{ACT_DIM} (check --env.history, --env.num-beams)")
     elif args.resume:
         ckpt = load_checkpoint(args.resume)
         if args.total_episodes <= ckpt["episode"]:
-            bad(f"the run in {args.resume!r} has done {ckpt['episode']} episodes; "
-                f"--total-episodes ({args.total_episodes}) must be larger to continue")
+            bad(f"{args.resume} already holds {ckpt['episode']} episodes; raise "
+                f"--total-episodes to continue")
     return ckpt
 
 
@@ -345,7 +365,7 @@ def main() -> None:
     except (ValueError, envs.RealCarUnavailable) as e:
         sys.exit(f"error: {e}")
     if args.capture_video:
-        env = envs.record_video(env, f"runs/{run_name}/videos")
+        env = envs.record_video(env, f"runs/{run_name}/videos", args.video_every)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     assert (obs_dim, act_dim) == (obs_dim_of(args.env), ACT_DIM), "env sizes changed: update obs_dim_of"
     low, high = env.action_space.low, env.action_space.high
@@ -388,8 +408,8 @@ def main() -> None:
         random.setstate(ckpt["rng"]["python"])
         set_numpy_rng_state(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        print(f"resuming {run_name} after episode {episode} (step {global_step}, "
-              f"{rb.size} transitions in the buffer)", flush=True)
+        print(f"resuming runs/{run_name} at episode {episode}, step {global_step}: "
+              f"{rb.size} transitions in the replay buffer, {num_updates} updates", flush=True)
 
     writer = SummaryWriter(f"runs/{run_name}")
     if not args.resume:
@@ -422,6 +442,18 @@ def main() -> None:
     signal.signal(signal.SIGTERM, on_signal)
 
     start_time, start_step, start_episode = time.time(), global_step, episode
+    # SPS counts episode steps (CleanRL's meaning); driven_SPS adds the reset policy's driving
+    reset_driven = 0
+    # the ETA: remaining episodes x the mean wall time (drive, update, reset) of the last 20
+    ep_seconds, last_print = deque(maxlen=20), start_time
+    cannot_update = (num_updates == 0
+                     and args.learning_starts + 1 > args.total_episodes * args.env.max_episode_steps)
+    if cannot_update:
+        print(f"warning: this run cannot update: the first update comes after "
+              f"{args.learning_starts} random steps (--learning-starts), and {args.total_episodes} "
+              f"episodes of at most {args.env.max_episode_steps} steps hold "
+              f"{args.total_episodes * args.env.max_episode_steps}; the smallest run that updates: "
+              f"{SMALLEST_RUN}", file=sys.stderr, flush=True)
     try:
         # a new seed per (re)start: the sim restarts the car at its initial pose with fresh noise
         obs, _ = env.reset(seed=args.seed + episode)
@@ -514,18 +546,22 @@ def main() -> None:
                 try:
                     obs, reset_info = env.reset()
                     reset_steps = reset_info["reset_steps"]
+                    reset_driven += reset_steps
                 except envs.RealCarUnavailable as e:
                     stop["why"] = f"lost the car ({e})"
 
             # ---- bookkeeping, checkpoint, progress ----
-            elapsed = time.time() - start_time
+            now = time.time()
+            elapsed = now - start_time
             sps = (global_step - start_step) / max(elapsed, 1e-9)
+            driven_sps = (global_step - start_step + reset_driven) / max(elapsed, 1e-9)
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
             writer.add_scalar("charts/mean_speed", speed_sum / max(ep_len, 1), global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/driven_SPS", driven_sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
             if reset_steps is not None:
                 writer.add_scalar("charts/reset_steps", reset_steps, global_step)
@@ -538,10 +574,21 @@ def main() -> None:
                 writer.add_scalar("losses/num_updates", num_updates, global_step)
             if args.save_model:
                 checkpoint()
-            eta = elapsed / (episode - start_episode) * (args.total_episodes - episode)
+            ep_seconds.append(now - last_print)
+            last_print = now
+            eta = np.mean(ep_seconds) * (args.total_episodes - episode)
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {ep_len} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {eta / 60:.1f} min", flush=True)
+                  f"driven_SPS {driven_sps:.0f} ETA {eta / 60:.1f} min", flush=True)
+            if num_updates == 0 and episode == start_episode + 1 and not cannot_update:  # will it?
+                expect = global_step + (args.total_episodes - episode) * ep_len
+                if expect <= args.learning_starts:
+                    print(f"warning: at {ep_len} steps per episode, the {args.total_episodes} "
+                          f"episodes drive about {expect} steps, fewer than the "
+                          f"{args.learning_starts} random steps before the first update "
+                          f"(--learning-starts): this run will likely end without an update; "
+                          f"the smallest run that updates: {SMALLEST_RUN}", file=sys.stderr,
+                          flush=True)
     except KeyboardInterrupt:  # the second Ctrl-C
         stop["why"] = "interrupted twice (not saved after the last checkpoint)"
     except envs.RealCarUnavailable as e:  # the first reset, or anywhere outside a step
@@ -559,8 +606,10 @@ def main() -> None:
         print(f"{'error: ' if lost else ''}{stop['why']} at episode {episode}: car stopped{saved}",
               file=sys.stderr)
         sys.exit(1 if lost else 130)
-    print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions"
-          + (f"; checkpoint {ckpt_path}" if args.save_model else ""))
+    print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
+          f"{num_updates} updates in {(time.time() - start_time) / 60:.1f} min", flush=True)
+    print(envs.output_line(f"runs/{run_name}", checkpoint=args.save_model,
+                           videos=args.capture_video), flush=True)
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -568,24 +617,27 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
     """The saved policy, deterministic (tanh of the Gaussian mean), no learning (Fig. 5)."""
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
-    returns = []
+    returns, collisions = [], 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     lost = None
     try:
         obs, _ = env.reset(seed=args.seed)
         for k in range(1, args.eval_episodes + 1):
-            ep_return, terminated, truncated = 0.0, False, False
+            ep_return, ep_len, terminated, truncated = 0.0, 0, False, False
             while not (terminated or truncated):
                 with torch.inference_mode():
                     _, _, a = actor.get_action(torch.as_tensor(obs, device=device).unsqueeze(0))
                 obs, reward, terminated, truncated, info = env.step(a[0].cpu().numpy())
                 ep_return += reward
+                ep_len += 1
+            collisions += int(terminated)
             returns.append(ep_return)
             if "episode_path" in info:  # the eval trajectories (Fig. 5)
                 np.save(f"runs/{run_name}/paths/episode_{k:04d}.npy", info["episode_path"])
             writer.add_scalar("eval/episodic_return", ep_return, k)
-            print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} "
-                  f"collision {bool(terminated)}", flush=True)
+            writer.add_scalar("eval/episodic_length", ep_len, k)
+            print(f"eval episode {k}/{args.eval_episodes} return {ep_return:.2f} length {ep_len} "
+                  f"collisions {collisions}", flush=True)
             if k < args.eval_episodes:
                 obs, _ = env.reset()
     except KeyboardInterrupt:
@@ -599,9 +651,11 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
             lost = lost or e
         writer.close()
     if returns:
-        print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes")
+        print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
+              f"collisions {collisions}", flush=True)
     if lost is not None:
         sys.exit(f"error: lost the car ({lost}): car stopped")
+    print(envs.output_line(f"runs/{run_name}", videos=args.capture_video), flush=True)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,9 @@ Differences from the official code, all forced by this task or made for the CPU:
   python tdmpc2.py                                     # 5M preset, simulated car
   python tdmpc2.py --model-size 1 --plan-deadline-ms 15
   python tdmpc2.py --eval-checkpoint runs/<run>/checkpoint.pt
+  python tdmpc2.py --total-episodes 10 --seed-steps 100 --model-size 1   # the smallest run that
+                                                       # updates (the default warm-up of 2500
+                                                       # random steps takes about 100 episodes)
 """
 from __future__ import annotations
 
@@ -41,6 +44,9 @@ import random
 import signal
 import sys
 import time
+import zipfile
+from collections import deque
+from typing import Annotated
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,34 +67,43 @@ MODEL_SIZES = {
     48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
     317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
 }
+SMALLEST_RUN = "python tdmpc2.py --total-episodes 10 --seed-steps 100 --model-size 1"
 REAL_DEADLINE_MS = 15.0  # --real's default planning budget: fits the 20 ms control period
 
 
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
+    """the name of this experiment (part of the run folder's name)"""
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """sets torch.backends.cudnn.deterministic"""
     cuda: bool = False
     """use CUDA (an error if it is not available)"""
     total_episodes: int = 200
-    """episodes to run (the paper's budget)"""
+    """episodes to run (the paper's budget); with --resume, the run's new total. The smallest run
+    that updates: --total-episodes 10 --seed-steps 100 --model-size 1"""
     residual: bool = False
-    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
+    """residual learning (w_b = 1, Eq. 3): the learner's action is a correction added to the MPPI
+    base action"""
     real: bool = False
     """drive the physical car instead of the simulator (plans with --plan-deadline-ms 15 unless
     given)"""
     capture_video: bool = False
-    """record videos of the simulated car (runs/{run_name}/videos)"""
+    """record every --video-every-th episode of the simulated car (runs/{run_name}/videos)"""
+    video_every: int = 25
+    """with --capture-video: record episodes 1, 1 + N, 1 + 2N, ..."""
     save_model: bool = True
-    """write runs/{run_name}/checkpoint.pt after every episode"""
-    resume: str | None = None
-    """continue the run of this checkpoint (same run folder, counters, replay buffer)"""
-    eval_checkpoint: str | None = None
-    """evaluate this checkpoint's planner deterministically (no noise, no learning) and exit"""
+    """write runs/{run_name}/checkpoint.pt after every episode (needed for --resume)"""
+    resume: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """continue the run of this checkpoint (same run folder, counters, replay buffer); the
+    run's settings come from the checkpoint, only --total-episodes, --threads, --cuda,
+    --plan-deadline-ms, --capture-video and --save-model/--no-save-model are taken from the
+    command line"""
+    eval_checkpoint: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """evaluate this checkpoint's planner deterministically (no exploration noise, no learning) and
+    exit"""
     eval_episodes: int = 10
     """episodes of --eval-checkpoint"""
     threads: int = 1
@@ -101,15 +116,15 @@ class Args:
     # Algorithm specific arguments
     model_size: int = 5
     """official preset: 1, 5, 19, 48 or 317 (M parameters); the five fields below override it"""
-    enc_dim: int | None = None
+    enc_dim: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """encoder hidden width (None: the preset's)"""
-    mlp_dim: int | None = None
+    mlp_dim: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """hidden width of dynamics, reward, termination, policy and Q networks (None: the preset's)"""
-    latent_dim: int | None = None
+    latent_dim: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """latent state size, a multiple of --simnorm-dim (None: the preset's)"""
-    num_enc_layers: int | None = None
+    num_enc_layers: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """encoder layers (None: the preset's)"""
-    num_q: int | None = None
+    num_q: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """Q-functions in the ensemble, >= 2 (None: the preset's)"""
     simnorm_dim: int = 8
     """SimNorm group size: the latent is split into groups of this many, each a softmax"""
@@ -149,9 +164,9 @@ class Args:
     """weight of the value loss"""
     termination_coef: float = 1.0
     """weight of the termination loss"""
-    discount: float | None = None
+    discount: Annotated[float | None, tyro.conf.arg(metavar="FLOAT")] = None
     """discount factor (None: the official rule from the episode length, 0.99 at 500 steps)"""
-    seed_steps: int | None = None
+    seed_steps: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
     """random warm-up steps before the first update (None: max(1000, 5 * episode length))"""
     horizon: int = 3
     """planning horizon and length of the training sub-trajectories"""
@@ -171,7 +186,7 @@ class Args:
     """MPPI temperature: elite score = exp(temperature * (value - max value))"""
     mpc: bool = True
     """act by latent planning (--no-mpc: by the policy prior alone)"""
-    plan_deadline_ms: float | None = None
+    plan_deadline_ms: Annotated[float | None, tyro.conf.arg(metavar="FLOAT")] = None
     """planning budget per action in ms: stop iterating before it is exceeded (None: run all
     iterations; with --real the default is 15 ms)"""
 
@@ -695,21 +710,33 @@ def dataclass_from(cls, d: dict):
     return cls(**kw)
 
 
+def unreadable(path: str) -> str:
+    """Why torch.load failed on ``path``, in the user's terms (not torch's internals)."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        return f"{path} is empty, not a checkpoint"
+    if head == b"PK\x03\x04" and not zipfile.is_zipfile(path):  # torch.save writes a zip
+        return f"{path} is truncated (an interrupted copy or a full disk?), not a whole checkpoint"
+    return f"{path} is not a checkpoint of this project"
+
+
 def load_checkpoint(path: str, device) -> dict:
     """Load one of this script's checkpoints; raise ValueError (one line) for anything else."""
     if not os.path.isfile(path):
         raise ValueError(f"checkpoint {path} does not exist")
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # not a torch file, truncated, foreign pickle...
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    except Exception:  # not a torch file, truncated, foreign pickle...
+        raise ValueError(unreadable(path)) from None
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
-        raise ValueError(f"{path} is not a checkpoint of this repo's scripts")
+        raise ValueError(f"{path} is not a checkpoint of this project")
     if ckpt["algo"] != ALGO:
-        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not {ALGO}")
+        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not a {ALGO} one")
     missing = {"agent", "buffer", "args", "obs_dim", "act_dim"} - set(ckpt)
     if missing:
-        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}")
+        raise ValueError(f"{path} is not a complete {ALGO} checkpoint (it lacks "
+                         f"{', '.join(sorted(missing))})")
     return ckpt
 
 
@@ -729,7 +756,7 @@ def validate(args: Args) -> None:
     resolve(args)
     for name in ("total_episodes", "eval_episodes", "enc_dim", "mlp_dim", "latent_dim",
                  "num_enc_layers", "simnorm_dim", "batch_size", "horizon", "iterations",
-                 "num_samples", "num_elites", "seed_steps"):
+                 "num_samples", "num_elites", "seed_steps", "video_every"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("lr", "enc_lr_scale", "grad_clip_norm", "tau", "rho", "min_std", "max_std",
@@ -839,7 +866,7 @@ def evaluate(args: Args, device) -> None:
     env = make_env(args)
     run_name = f"{ckpt['run_name']}_eval"
     if args.capture_video:
-        env = envs.record_video(env, f"runs/{run_name}/videos")
+        env = envs.record_video(env, f"runs/{run_name}/videos", args.video_every)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
@@ -878,6 +905,7 @@ def evaluate(args: Args, device) -> None:
         late = f", deadline misses {misses}" if args.plan_deadline_ms is not None else ""
         print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
               f"collisions {collisions}{late}", flush=True)
+    print(envs.output_line(f"runs/{run_name}", videos=args.capture_video), flush=True)
 
 
 class GracefulStop:
@@ -943,13 +971,13 @@ def main() -> None:
         global_step, episode, collisions = ckpt["global_step"], ckpt["episode"], ckpt["collisions"]
         updates, misses, run_name = ckpt["updates"], ckpt["deadline_misses"], ckpt["run_name"]
         set_rng_state(ckpt["rng"])
-        print(f"resuming {run_name} at episode {episode}, step {global_step} "
-              f"({buffer.steps} buffer steps, {updates} updates)", flush=True)
+        print(f"resuming runs/{run_name} at episode {episode}, step {global_step}: "
+              f"{buffer.steps} steps in the replay buffer, {updates} updates", flush=True)
     run_dir = f"runs/{run_name}"
     os.makedirs(f"{run_dir}/paths", exist_ok=True)
     ckpt_path = f"{run_dir}/checkpoint.pt"
     if args.capture_video:
-        env = envs.record_video(env, f"{run_dir}/videos")
+        env = envs.record_video(env, f"{run_dir}/videos", args.video_every)
     from torch.utils.tensorboard import SummaryWriter
     # on --resume, drop events logged after the checkpoint (an episode that was not saved)
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt is not None else None)
@@ -957,7 +985,8 @@ def main() -> None:
         writer.add_text("hyperparameters", envs.hparams_table(args))
     print(f"{run_name}: {sum(p.numel() for p in agent.model.parameters() if p.requires_grad):,} "
           f"learnable parameters, discount {args.discount:.3f}, {args.seed_steps} seed steps, "
-          f"planning deadline {args.plan_deadline_ms or 'none'} ms", flush=True)
+          f"planning deadline {f'{args.plan_deadline_ms} ms' if args.plan_deadline_ms else 'none'}",
+          flush=True)
 
     def checkpoint() -> None:
         if not args.save_model:
@@ -970,6 +999,17 @@ def main() -> None:
 
     centre, half = action_map(env)
     start, start_step, ep_lengths = time.time(), global_step, []
+    # SPS counts episode steps (CleanRL's meaning); driven_SPS adds the reset policy's driving
+    reset_driven = 0
+    # the ETA: remaining episodes x the mean wall time (drive, update, reset) of the last 20
+    ep_seconds, last_print = deque(maxlen=20), start
+    cannot_update = updates == 0 and args.seed_steps > args.total_episodes * args.env.max_episode_steps
+    if cannot_update:
+        print(f"warning: this run cannot update: the first update comes after "
+              f"{args.seed_steps} random steps (--seed-steps), and {args.total_episodes} episodes "
+              f"of at most {args.env.max_episode_steps} steps hold "
+              f"{args.total_episodes * args.env.max_episode_steps}; the smallest run that "
+              f"updates: {SMALLEST_RUN}", file=sys.stderr, flush=True)
     stop, hard_stop, device_error = GracefulStop(), False, ""
     try:
         obs, _ = env.reset(seed=args.seed)
@@ -1009,18 +1049,27 @@ def main() -> None:
                 if updates == 0:
                     print(f"warm-up done ({global_step} random steps): {global_step} updates",
                           flush=True)
+                burst = global_step - updates  # progress of a long burst (the warm-up's)
                 while updates < global_step and not stop.requested:
                     metrics.append(agent.update(buffer.sample(args.batch_size, device)))
                     updates += 1
+                    done = burst - (global_step - updates)
+                    if burst >= 100 and done % (burst // 10) == 0 and done < burst:
+                        left = (time.time() - t_update) / done * (burst - done)
+                        print(f"update {done}/{burst} of the burst, {left / 60:.1f} min left",
+                              flush=True)
             update_seconds = time.time() - t_update
 
-            sps = (global_step - start_step) / max(time.time() - start, 1e-9)
+            now = time.time()
+            sps = (global_step - start_step) / max(now - start, 1e-9)
+            driven_sps = (global_step - start_step + reset_driven) / max(now - start, 1e-9)
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", length, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
             writer.add_scalar("charts/mean_speed", speed_sum / length, global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/driven_SPS", driven_sps, global_step)
             writer.add_scalar("charts/update_seconds", update_seconds, global_step)
             writer.add_scalar("charts/updates", updates, global_step)
             stats.log(writer, global_step, misses)
@@ -1030,13 +1079,25 @@ def main() -> None:
                     writer.add_scalar(f"losses/{k}", v, global_step)
             if "episode_path" in info:
                 np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
-            left = (args.total_episodes - episode) * (time.time() - start) / len(ep_lengths)
+            ep_seconds.append(now - last_print)
+            last_print = now
+            left = (args.total_episodes - episode) * np.mean(ep_seconds)
             plan = f" plan {np.median(stats.ms):.0f} ms" if stats.ms else ""
             print(f"episode {episode}/{args.total_episodes} return {ep_return:.2f} "
                   f"length {length} collisions {collisions} SPS {sps:.0f} "
-                  f"ETA {left / 60:.1f} min{plan}", flush=True)
+                  f"driven_SPS {driven_sps:.0f} ETA {left / 60:.1f} min{plan}", flush=True)
+            if updates == 0 and len(ep_lengths) == 1 and not cannot_update:  # will it update?
+                expect = global_step + (args.total_episodes - episode) * length
+                if expect < args.seed_steps:
+                    print(f"warning: at {length} steps per episode, the {args.total_episodes} "
+                          f"episodes drive about {expect} steps, fewer than the "
+                          f"{args.seed_steps} random steps before the first update "
+                          f"(--seed-steps): this run will likely end without an update; the "
+                          f"smallest run that updates: {SMALLEST_RUN}", file=sys.stderr,
+                          flush=True)
             if episode < args.total_episodes and not stop.requested:
                 obs, info = env.reset()
+                reset_driven += info["reset_steps"]
                 writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
             checkpoint()
     except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint is kept as it is
@@ -1060,6 +1121,8 @@ def main() -> None:
         sys.exit(1 if device_error else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates, {misses} deadline misses in {(time.time() - start) / 60:.1f} min",
+          flush=True)
+    print(envs.output_line(run_dir, checkpoint=args.save_model, videos=args.capture_video),
           flush=True)
 
 

@@ -21,7 +21,8 @@ SIM_ID = "ResetFreeRacing-v0"
 REAL_ID = "ResetFreeRacingReal-v0"
 
 __all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
-           "SimCar", "make", "base_policy", "env_id", "hparams_table", "record_video"]
+           "SimCar", "make", "base_policy", "env_id", "hparams_table", "output_line",
+           "record_video"]
 
 
 def env_id(real: bool = False) -> str:
@@ -66,6 +67,16 @@ def record_video(env: gym.Env, folder: str, every: int = 25) -> gym.Env:
     """Episode videos of the simulated car (gymnasium's RecordVideo, every ``every`` episodes)."""
     return gym.wrappers.RecordVideo(env, folder, episode_trigger=lambda e: e % every == 0,
                                     disable_logger=True)
+
+
+def output_line(run_dir: str, checkpoint: bool = False, videos: bool = False) -> str:
+    """The last line of every script: where its output went (the same words in all of them)."""
+    what = ["TensorBoard event files", "paths/ (episode trajectories)"]
+    if checkpoint:
+        what.append("checkpoint.pt")
+    if videos:
+        what.append("videos/")
+    return f"output in {run_dir}/: {', '.join(what)}"
 
 
 def hparams_table(args) -> str:

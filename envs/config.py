@@ -73,7 +73,7 @@ class EnvConfig:
     """brake the simulated car to a stop while the learner updates (as the real car does)"""
 
     def validate(self) -> "EnvConfig":
-        """Refuse settings that make no sense, naming the field."""
+        """Refuse settings that make no sense, naming the flag (--env.NAME) as the user types it."""
         positive = ["history", "num_beams", "max_episode_steps", "speed_max", "steer_max",
                     "restart_clear_steps", "max_reset_steps", "base_temperature",
                     "base_samples", "mu", "wall_radius", "lidar_max_range", "residual_scale"]
@@ -83,31 +83,36 @@ class EnvConfig:
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError(f"EnvConfig.{f.name} must be finite, got {v}")
+                raise ValueError(f"--env.{_flag(f.name)} must be finite, got {v}")
         for name in positive:
             if not getattr(self, name) > 0:
-                raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise ValueError(f"--env.{_flag(name)} must be > 0, got {getattr(self, name)}")
         for name in non_negative:
             if getattr(self, name) < 0:
-                raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)}")
+                raise ValueError(f"--env.{_flag(name)} must be >= 0, got {getattr(self, name)}")
         if self.num_beams > 1081:
-            raise ValueError(f"EnvConfig.num_beams must be <= 1081, got {self.num_beams}")
+            raise ValueError(f"--env.num-beams must be <= 1081, got {self.num_beams}")
         if self.speed_min >= self.speed_max:
-            raise ValueError(f"EnvConfig.speed_min ({self.speed_min}) must be below speed_max "
+            raise ValueError(f"--env.speed-min ({self.speed_min}) must be below --env.speed-max "
                              f"({self.speed_max})")
         if self.steer_max > 0.4189 + 1e-9:
-            raise ValueError(f"EnvConfig.steer_max must be <= 0.4189 rad (the steering limit), "
+            raise ValueError(f"--env.steer-max must be <= 0.4189 rad (the steering limit), "
                              f"got {self.steer_max}")
         if self.inner_radius > 0 and self.wall_radius - self.inner_radius < 0.8:
-            raise ValueError(f"EnvConfig.inner_radius ({self.inner_radius}) leaves a ring narrower "
-                             f"than 0.8 m inside wall_radius ({self.wall_radius})")
+            raise ValueError(f"--env.inner-radius ({self.inner_radius}) leaves a ring narrower "
+                             f"than 0.8 m inside --env.wall-radius ({self.wall_radius})")
         if self.wall_radius < 0.6:
-            raise ValueError(f"EnvConfig.wall_radius must be >= 0.6 m (the car is 0.58 m long), "
+            raise ValueError(f"--env.wall-radius must be >= 0.6 m (the car is 0.58 m long), "
                              f"got {self.wall_radius}")
         if self.tyre_model not in ("linear", "saturating"):
-            raise ValueError(f"EnvConfig.tyre_model must be 'linear' or 'saturating', "
+            raise ValueError(f"--env.tyre-model must be 'linear' or 'saturating', "
                              f"got {self.tyre_model!r}")
         if self.dynamics not in ("gym", "corrected"):
-            raise ValueError(f"EnvConfig.dynamics (--env.dynamics) must be 'gym' or 'corrected', "
+            raise ValueError(f"--env.dynamics must be 'gym' or 'corrected', "
                              f"got {self.dynamics!r}")
         return self
+
+
+def _flag(name: str) -> str:
+    """A field's command-line spelling under --env (tyro writes underscores as dashes)."""
+    return name.replace("_", "-")

@@ -3,7 +3,7 @@ UST-20LX on a TCP port of 127.0.0.1, both speaking the real wire protocols and b
 the simulator's physics (``envs.sim.SimCar``, stepped in real time every 20 ms).
 
     python -m hardware.emulate            # prints the flags to pass, runs until Ctrl-C
-    python sac.py --real --real-car.port /dev/pts/N --real-car.lidar-host 127.0.0.1 \\
+    python sac.py --real --residual --real-car.port /dev/pts/N --real-car.lidar-host 127.0.0.1 \\
         --real-car.lidar-port P
 
 The emulated firmware follows the real one: SET_RPM drives the speed controller, a brake
@@ -399,8 +399,8 @@ def main() -> None:
 
     import tyro
 
-    args = tyro.cli(EmulateArgs, description="Emulated VESC (pty) and UST-20LX (TCP) for "
-                                             "a dry run of --real")
+    args = tyro.cli(EmulateArgs, prog="python -m hardware.emulate",  # not sys.argv[0]'s full path
+                    description="Emulated VESC (pty) and UST-20LX (TCP) for a dry run of --real")
     if args.values_layout not in (73, 74):
         sys.exit(f"error: --values-layout must be 73 or 74, got {args.values_layout}")
     try:
@@ -413,7 +413,7 @@ def main() -> None:
     signal.signal(signal.SIGTERM, on_term)
     print(f"emulated VESC on {emu.vesc.port}, emulated UST-20LX on {emu.ust.host}:{emu.ust.port}")
     print("flags: " + " ".join(emu.flags))
-    print(f"dry run: python sac.py --real {' '.join(emu.flags)}", flush=True)
+    print(f"dry run: python sac.py --real --residual {' '.join(emu.flags)}", flush=True)
     try:
         while True:
             time.sleep(args.status_every or 3600)

@@ -182,13 +182,13 @@ def test_observations_stay_in_the_unit_box_over_long_random_rollouts():
     assert 0.0 <= low and high <= 1.0 and ends > 0
 
 
-def test_bad_settings_are_refused_with_the_field_named():
-    for kw, field in [({"wall_radius": 0.0}, "wall_radius"), ({"history": 0}, "history"),
-                      ({"mu": -0.1}, "mu"), ({"tyre_model": "magic"}, "tyre_model"),
-                      ({"speed_min": 4.0}, "speed_min"), ({"obs_delay": -1}, "obs_delay"),
-                      ({"mu": float("nan")}, "mu"),
-                      ({"dynamics": "exact"}, "--env.dynamics")]:
-        with pytest.raises(ValueError, match=field):
+def test_bad_settings_are_refused_with_the_flag_named():
+    for kw, flag in [({"wall_radius": 0.0}, "--env.wall-radius"), ({"history": 0}, "--env.history"),
+                     ({"mu": -0.1}, "--env.mu"), ({"tyre_model": "magic"}, "--env.tyre-model"),
+                     ({"speed_min": 4.0}, "--env.speed-min"), ({"obs_delay": -1}, "--env.obs-delay"),
+                     ({"mu": float("nan")}, "--env.mu"),
+                     ({"dynamics": "exact"}, "--env.dynamics")]:
+        with pytest.raises(ValueError, match=flag):
             envs.make(EnvConfig(**kw))
 
 

@@ -186,7 +186,7 @@ def test_bad_input_gives_one_line(tmp_path):
         (["--resume", "missing.pt"], "does not exist"),
         (["--eval-checkpoint", "sac.pt"], "sac checkpoint, not ppo"),
         (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
-        (["--env.mu", "-1"], "EnvConfig.mu must be > 0"),
+        (["--env.mu", "-1"], "--env.mu must be > 0"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     ]
     env = {**os.environ, "PYTHONPATH": REPO}

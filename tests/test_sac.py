@@ -231,7 +231,7 @@ def test_bad_input_gives_one_line(tmp_path, trained):
         (["--tau", "0"], "--tau must be in (0, 1]"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
         (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),  # no such car
-        (["--env.mu", "-1"], "EnvConfig.mu must be > 0"),
+        (["--env.mu", "-1"], "--env.mu must be > 0"),
         (["--resume", "missing.pt"], "does not exist"),
         (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not a sac one"),
         (["--eval-checkpoint", "junk.pt"], "cannot read checkpoint"),
