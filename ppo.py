@@ -5,7 +5,7 @@
     python ppo.py --total-episodes 30 --num-steps 256   # the smallest run that updates (~1 min)
 
 An update needs --num-steps (2048) steps of whole episodes; early episodes end in the wall after
-about 20-25 steps, so the default rollout takes about 100 episodes to fill.
+20-40 steps, so the default rollout takes about 50-100 episodes to fill.
 
 The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.py:
 - Episodes are never cut: a rollout collects WHOLE episodes until it holds at least

@@ -32,7 +32,7 @@ Differences from the official code, all forced by this task or made for the CPU:
   python tdmpc2.py --eval-checkpoint runs/<run>/checkpoint.pt
   python tdmpc2.py --total-episodes 10 --seed-steps 100 --model-size 1   # the smallest run that
                                                        # updates (the default warm-up of 2500
-                                                       # random steps takes about 100 episodes)
+                                                       # random steps takes 60-130 episodes)
 """
 from __future__ import annotations
 
@@ -1079,7 +1079,8 @@ def main() -> None:
                     writer.add_scalar(f"losses/{k}", v, global_step)
             if "episode_path" in info:
                 np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
-            ep_seconds.append(now - last_print)
+            if len(metrics) <= length or not ep_seconds:  # not the one-off warm-up burst
+                ep_seconds.append(now - last_print)
             last_print = now
             left = (args.total_episodes - episode) * np.mean(ep_seconds)
             plan = f" plan {np.median(stats.ms):.0f} ms" if stats.ms else ""
