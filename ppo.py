@@ -2,7 +2,7 @@
 
     python ppo.py                      # PPO, the policy outputs the full command (w_b = 0)
     python ppo.py --residual           # PPO (Residual): corrections on top of MPPI (w_b = 1)
-    python ppo.py --total-episodes 30 --num-steps 256   # the smallest run that updates (~1 min)
+    python ppo.py --total-episodes 30 --num-steps 256   # the smallest run that updates
 
 An update needs --num-steps (2048) steps of whole episodes; early episodes end in the wall after
 20-40 steps, so the default rollout takes about 50-100 episodes to fill.
@@ -30,9 +30,9 @@ import random
 import signal
 import sys
 import time
-from typing import Annotated
 import zipfile
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -43,7 +43,7 @@ from torch.distributions.normal import Normal
 import envs
 
 ALGO = "ppo"
-SMALLEST_RUN = "python ppo.py --total-episodes 30 --num-steps 256"  # about 3 updates, ~1 min
+SMALLEST_RUN = "python ppo.py --total-episodes 30 --num-steps 256"  # 4 updates at seed 1
 
 
 @dataclass

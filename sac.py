@@ -24,8 +24,8 @@ import sys
 import time
 import zipfile
 from collections import deque
-from typing import Annotated
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 import torch

@@ -184,8 +184,8 @@ def test_bad_input_gives_one_line(tmp_path):
         (["--real", "--num-envs", "2"], "--num-envs must be 1"),
         (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),
         (["--resume", "missing.pt"], "does not exist"),
-        (["--eval-checkpoint", "sac.pt"], "sac checkpoint, not ppo"),
-        (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
+        (["--eval-checkpoint", "sac.pt"], "sac checkpoint, not a ppo one"),
+        (["--eval-checkpoint", "junk.pt"], "junk.pt is not a checkpoint of this project"),
         (["--env.mu", "-1"], "--env.mu must be > 0"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     ]

@@ -234,9 +234,9 @@ def test_bad_input_gives_one_line(tmp_path, trained):
         (["--env.mu", "-1"], "--env.mu must be > 0"),
         (["--resume", "missing.pt"], "does not exist"),
         (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not a sac one"),
-        (["--eval-checkpoint", "junk.pt"], "cannot read checkpoint"),
-        (["--eval-checkpoint", ck, "--env.history", "2"], "observations of size 75"),
-        (["--resume", ck, "--eval-checkpoint", ck], "either --resume or --eval-checkpoint"),
+        (["--eval-checkpoint", "junk.pt"], "junk.pt is not a checkpoint of this project"),
+        (["--eval-checkpoint", ck, "--env.history", "2"], "observation/action size 75/2"),
+        (["--resume", ck, "--eval-checkpoint", ck], "--resume and --eval-checkpoint exclude each other"),
     ]
     env = {**os.environ, "PYTHONPATH": REPO}
     procs = [subprocess.Popen([sys.executable, os.path.join(REPO, "sac.py"), *a], cwd=tmp_path,

@@ -290,8 +290,8 @@ def test_bad_input_gives_one_line(trained, tmp_path):
         (["--plan-deadline-ms", "0"], "--plan-deadline-ms must be > 0"),
         (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),
         (["--resume", "missing.pt"], "does not exist"),
-        (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not tdmpc2"),
-        (["--eval-checkpoint", "junk.pt"], "not a readable checkpoint"),
+        (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not a tdmpc2 one"),
+        (["--eval-checkpoint", "junk.pt"], "junk.pt is not a checkpoint of this project"),
         (["--eval-checkpoint", good, "--env.num-beams", "10"], "observation/action size 75/2"),
     ]
     env = {**os.environ, "PYTHONPATH": REPO}
