@@ -174,7 +174,7 @@ def test_resume_continues_counters_and_buffer(tmp_path):
     # nothing left to do: a clear error
     p3 = run(tmp_path, "--resume", path, "--total-episodes", "4")
     assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")
-    assert "must be larger" in p3.stderr
+    assert "already holds 4 episodes; raise --total-episodes to continue" in p3.stderr
 
 
 def test_hard_target_update_copies_the_critics(tmp_path):
