@@ -1,5 +1,12 @@
 """PPO (Schulman et al. 2017) for the reset-free racing car, CleanRL style, in one file.
 
+    python ppo.py                      # PPO, the policy outputs the full command (w_b = 0)
+    python ppo.py --residual           # PPO (Residual): corrections on top of MPPI (w_b = 1)
+    python ppo.py --total-episodes 30 --num-steps 256   # the smallest run that updates
+
+An update needs --num-steps (2048) steps of whole episodes; early episodes end in the wall after
+20-40 steps, so the default rollout takes about 50-100 episodes to fill.
+
 The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.py:
 - Episodes are never cut: a rollout collects WHOLE episodes until it holds at least
   --num-steps transitions, then the learner updates while the car is paused (the paper's
@@ -23,7 +30,9 @@ import random
 import signal
 import sys
 import time
+import zipfile
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -34,37 +43,43 @@ from torch.distributions.normal import Normal
 import envs
 
 ALGO = "ppo"
+SMALLEST_RUN = "python ppo.py --total-episodes 30 --num-steps 256"  # 4 updates at seed 1
 
 
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
+    """the name of this experiment (part of the run folder's name)"""
     seed: int = 1
-    """seed of the experiment (env i of --num-envs is seeded seed + i)"""
+    """seed of the experiment (car i of --num-envs gets seed + i)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """sets torch.backends.cudnn.deterministic"""
     cuda: bool = False
     """use CUDA (an error if it is not available)"""
     total_episodes: int = 200
-    """episodes to run (the paper's budget)"""
+    """episodes to run (the paper's budget); with --resume, the run's new total. The smallest run
+    that updates: --total-episodes 30 --num-steps 256"""
     residual: bool = False
-    """residual policy: the learner's action is added to the MPPI base action (w_b = 1, Eq. 3)"""
+    """residual learning (w_b = 1, Eq. 3): the learner's action is a correction added to the MPPI
+    base action"""
     real: bool = False
     """drive the physical car instead of the simulator"""
     log_ticks: bool = False
     """record every control tick to runs/{run_name}/ticks-NNN.mcap (MCAP, ROS 2 types; a resume
     starts a new file); always on with --real"""
     capture_video: bool = False
-    """record videos of the (first) simulated car (runs/{run_name}/videos)"""
+    """record every --video-every-th episode of the first simulated car (runs/{run_name}/videos)"""
+    video_every: int = 25
+    """with --capture-video: record episodes 1, 1 + N, 1 + 2N, ..."""
     save_model: bool = True
-    """write runs/{run_name}/checkpoint.pt after every episode"""
-    resume: str | None = None
+    """write runs/{run_name}/checkpoint.pt after every episode (needed for --resume)"""
+    resume: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
     """continue the run of this checkpoint (same run folder, counters, rollout, normalisers);
     its settings, except the budget, the machine and the devices (--real-car.*), which follow
     the command line (a note names any other flag given)"""
-    eval_checkpoint: str | None = None
-    """evaluate this checkpoint's policy deterministically (no learning) and exit"""
+    eval_checkpoint: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """evaluate this checkpoint's policy deterministically (no exploration noise, no learning) and
+    exit"""
     eval_episodes: int = 10
     """episodes of --eval-checkpoint"""
     threads: int = 1
@@ -104,7 +119,7 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """global gradient-norm clip"""
-    target_kl: float | None = None
+    target_kl: Annotated[float | None, tyro.conf.arg(metavar="FLOAT")] = None
     """stop an update's epochs early once the approximate KL exceeds this (None: never)"""
     norm_obs: bool = True
     """normalise observations by a running mean / variance (clipped to +-10)"""
@@ -247,21 +262,33 @@ def dataclass_from(cls, d: dict):
     return cls(**kw)
 
 
+def unreadable(path: str) -> str:
+    """Why torch.load failed on ``path``, in the user's terms (not torch's internals)."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        return f"{path} is empty, not a checkpoint"
+    if head == b"PK\x03\x04" and not zipfile.is_zipfile(path):  # torch.save writes a zip
+        return f"{path} is truncated (an interrupted copy or a full disk?), not a whole checkpoint"
+    return f"{path} is not a checkpoint of this project"
+
+
 def load_checkpoint(path: str, device) -> dict:
     """Load one of this script's checkpoints; raise ValueError (one line) for anything else."""
     if not os.path.isfile(path):
         raise ValueError(f"checkpoint {path} does not exist")
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # not a torch file, truncated, foreign pickle...
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    except Exception:  # not a torch file, truncated, foreign pickle...
+        raise ValueError(unreadable(path)) from None
     if not isinstance(ckpt, dict) or "algo" not in ckpt:
-        raise ValueError(f"{path} is not a checkpoint of this repo's scripts")
+        raise ValueError(f"{path} is not a checkpoint of this project")
     if ckpt["algo"] != ALGO:
-        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not {ALGO}")
+        raise ValueError(f"{path} is a {ckpt['algo']} checkpoint, not a {ALGO} one")
     missing = {"agent", "optimizer", "obs_rms", "return_rms", "args", "obs_dim", "act_dim"} - set(ckpt)
     if missing:
-        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}")
+        raise ValueError(f"{path} is not a complete {ALGO} checkpoint (it lacks "
+                         f"{', '.join(sorted(missing))})")
     return ckpt
 
 
@@ -359,7 +386,7 @@ def ppo_update(agent, optimizer, rollout, args, device) -> dict:
 def validate(args: Args) -> None:
     """Refuse settings that make no sense, with one line, before any env or device is built."""
     for name in ("total_episodes", "eval_episodes", "num_envs", "num_steps", "minibatch_size",
-                 "update_epochs", "hidden_dim"):
+                 "update_epochs", "hidden_dim", "video_every"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("learning_rate", "clip_coef", "max_grad_norm"):
@@ -426,7 +453,7 @@ def evaluate(args: Args, device) -> None:
     env = make_envs(args)[0]
     run_name = f"{ckpt['run_name']}_eval"
     if args.capture_video:
-        env = envs.record_video(env, f"runs/{run_name}/videos")
+        env = envs.record_video(env, f"runs/{run_name}/videos", args.video_every)
     if args.log_ticks or args.real:  # every tick, beside the run's checkpoint
         envs.log_ticks(env, f"runs/{run_name}", script=ALGO)
     from torch.utils.tensorboard import SummaryWriter
@@ -466,6 +493,7 @@ def evaluate(args: Args, device) -> None:
     if returns:
         print(f"eval mean return {np.mean(returns):.2f} over {len(returns)} episodes, "
               f"collisions {collisions}", flush=True)
+    print(envs.output_line(f"runs/{run_name}", videos=args.capture_video), flush=True)
 
 
 def main() -> None:
@@ -518,13 +546,14 @@ def main() -> None:
         global_step, episode = ckpt["global_step"], ckpt["episode"]
         collisions, updates, run_name = ckpt["collisions"], ckpt["updates"], ckpt["run_name"]
         set_rng_state(ckpt["rng"])
-        print(f"resuming {run_name} at episode {episode}, step {global_step} "
-              f"({sum(len(ep['rewards']) for ep in rollout)} rollout steps kept)", flush=True)
+        print(f"resuming runs/{run_name} at episode {episode}, step {global_step}: "
+              f"{sum(len(ep['rewards']) for ep in rollout)} rollout steps kept, {updates} updates",
+              flush=True)
     run_dir = f"runs/{run_name}"
     os.makedirs(f"{run_dir}/paths", exist_ok=True)
     ckpt_path = f"{run_dir}/checkpoint.pt"
     if args.capture_video:
-        cars[0] = envs.record_video(cars[0], f"{run_dir}/videos")
+        cars[0] = envs.record_video(cars[0], f"{run_dir}/videos", args.video_every)
     if args.log_ticks or args.real:  # every tick, beside the checkpoint; one file per env
         for i, car in enumerate(cars):
             envs.log_ticks(car, run_dir, name="ticks" if len(cars) == 1 else f"ticks-env{i}",
@@ -555,6 +584,17 @@ def main() -> None:
 
     ep: list = [None] * args.num_envs
     start, start_step, ep_lengths = time.time(), global_step, []
+    # SPS counts episode steps (CleanRL's meaning); driven_SPS adds the reset policy's driving
+    reset_driven = 0
+    # the ETA's window: from the end of the update before the last one (one whole rollout and
+    # its update), so that it follows the real rate of episodes and updates
+    eta_from, last_update_end = (start, episode), None
+    cannot_update = updates == 0 and args.num_steps > args.total_episodes * args.env.max_episode_steps
+    if cannot_update:
+        print(f"warning: this run cannot update: an update needs {args.num_steps} steps of whole "
+              f"episodes (--num-steps), and {args.total_episodes} episodes of at most "
+              f"{args.env.max_episode_steps} steps hold {args.total_episodes * args.env.max_episode_steps}; "
+              f"the smallest run that updates: {SMALLEST_RUN}", file=sys.stderr, flush=True)
     in_update, interrupted, lost = False, False, ""
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
         signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
@@ -577,6 +617,9 @@ def main() -> None:
                 rollout = []
                 in_update = False
                 update_seconds = time.time() - t0
+                if last_update_end is not None:
+                    eta_from = last_update_end
+                last_update_end = (time.time(), episode)
                 writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
                 writer.add_scalar("charts/update_seconds", update_seconds, global_step)
                 writer.add_scalar("charts/updates", updates, global_step)
@@ -584,6 +627,7 @@ def main() -> None:
                     writer.add_scalar(f"losses/{k}", v, global_step)
                 for i, env in enumerate(cars):
                     first, info = env.reset()
+                    reset_driven += info["reset_steps"]
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
                     running[i] = True
@@ -624,23 +668,36 @@ def main() -> None:
                 episode += 1
                 collisions += int(terminated)
                 ep_lengths.append(length)
-                sps = (global_step - start_step) / max(time.time() - start, 1e-9)
+                now = time.time()
+                sps = (global_step - start_step) / max(now - start, 1e-9)
+                driven_sps = (global_step - start_step + reset_driven) / max(now - start, 1e-9)
                 writer.add_scalar("charts/episodic_return", e["return"], global_step)
                 writer.add_scalar("charts/episodic_length", length, global_step)
                 writer.add_scalar("charts/collisions", collisions, global_step)
                 writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
+                writer.add_scalar("charts/driven_SPS", driven_sps, global_step)
                 if "interventions" in info:  # the real car: operator takeovers, steps driven by hand
                     writer.add_scalar("charts/interventions", info["interventions"], global_step)
                     writer.add_scalar("charts/manual_steps", info["manual_steps"], global_step)
                 if "episode_path" in info:
                     np.save(f"{run_dir}/paths/episode_{episode:04d}.npy", info["episode_path"])
-                left = (args.total_episodes - episode) * np.mean(ep_lengths) / max(sps, 1e-9)
+                left = ((args.total_episodes - episode) * (now - eta_from[0])
+                        / max(episode - eta_from[1], 1))
                 print(f"episode {episode}/{args.total_episodes} return {e['return']:.2f} "
                       f"length {length} collisions {collisions} SPS {sps:.0f} "
-                      f"ETA {left / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
+                      f"driven_SPS {driven_sps:.0f} ETA {left / 60:.1f} min" + (f" (held: {info['held']})" if info.get("held") else ""),
                       flush=True)
+                if updates == 0 and len(ep_lengths) == 1 and not cannot_update:  # will it update?
+                    kept = sum(len(r["rewards"]) for r in rollout)
+                    expect = kept + (args.total_episodes - episode) * length
+                    if expect < args.num_steps:
+                        print(f"warning: at {length} steps per episode, the {args.total_episodes} "
+                              f"episodes collect about {expect} of the {args.num_steps} steps an "
+                              f"update needs (--num-steps): this run will likely end without an "
+                              f"update; the smallest run that updates: {SMALLEST_RUN}",
+                              file=sys.stderr, flush=True)
                 ep[i] = None
                 if episode >= args.total_episodes:
                     checkpoint()
@@ -650,6 +707,7 @@ def main() -> None:
                 else:
                     writer.add_scalar("charts/update_seconds", 0.0, global_step)
                     first, info = cars[i].reset()
+                    reset_driven += info["reset_steps"]
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
                 checkpoint()
@@ -674,6 +732,8 @@ def main() -> None:
         sys.exit(1 if lost else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates in {(time.time() - start) / 60:.1f} min", flush=True)
+    print(envs.output_line(run_dir, checkpoint=args.save_model, videos=args.capture_video),
+          flush=True)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ UST-20LX on a TCP port of 127.0.0.1, both speaking the real wire protocols and b
 the simulator's physics (``envs.sim.SimCar``, stepped in real time every 20 ms).
 
     python -m hardware.emulate            # prints the flags to pass, runs until Ctrl-C
-    python sac.py --real --real-car.port /dev/pts/N --real-car.lidar-host 127.0.0.1 \\
+    python sac.py --real --residual --real-car.port /dev/pts/N --real-car.lidar-host 127.0.0.1 \\
         --real-car.lidar-port P --real-car.gamepad /dev/pts/M
 
 A gamepad is emulated too (a pty giving the kernel's joystick events); typed into the
@@ -626,7 +626,7 @@ def main() -> None:
 
     import tyro
 
-    args = tyro.cli(EmulateArgs, prog="python -m hardware.emulate",
+    args = tyro.cli(EmulateArgs, prog="python -m hardware.emulate",  # not sys.argv[0]'s full path
                     description="Emulated VESC (pty), UST-20LX (TCP) and gamepad (pty) for a "
                                 "dry run of --real")
     if args.values_layout not in (73, 74):
@@ -645,7 +645,7 @@ def main() -> None:
     print(f"emulated VESC on {emu.vesc.port}, emulated UST-20LX on {emu.ust.host}:{emu.ust.port}"
           f", emulated gamepad on {emu.gamepad.port}")
     print("flags: " + " ".join(emu.flags))
-    print(f"dry run: python sac.py --real {' '.join(emu.flags)}")
+    print(f"dry run: python sac.py --real --residual {' '.join(emu.flags)}")
     print("gamepad: type d + Enter to hold / release the deadman (button 5), t the takeover "
           "(button 4), u to unplug it", flush=True)
     threading.Thread(target=gamepad_keys, args=(emu, 5, 4), name="emu-keys",

@@ -174,7 +174,7 @@ def test_resume_continues_counters_and_buffer(tmp_path):
     # nothing left to do: a clear error
     p3 = run(tmp_path, "--resume", path, "--total-episodes", "4")
     assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")
-    assert "must be larger" in p3.stderr
+    assert "already holds 4 episodes; raise --total-episodes to continue" in p3.stderr
 
 
 def test_hard_target_update_copies_the_critics(tmp_path):
@@ -231,12 +231,12 @@ def test_bad_input_gives_one_line(tmp_path, trained):
         (["--tau", "0"], "--tau must be in (0, 1]"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
         (["--real", "--real-car.port", "/nonexistent/tty"], "/nonexistent/tty"),  # no such car
-        (["--env.mu", "-1"], "EnvConfig.mu must be > 0"),
+        (["--env.mu", "-1"], "--env.mu must be > 0"),
         (["--resume", "missing.pt"], "does not exist"),
         (["--eval-checkpoint", "ppo.pt"], "ppo checkpoint, not a sac one"),
-        (["--eval-checkpoint", "junk.pt"], "cannot read checkpoint"),
-        (["--eval-checkpoint", ck, "--env.history", "2"], "observations of size 75"),
-        (["--resume", ck, "--eval-checkpoint", ck], "either --resume or --eval-checkpoint"),
+        (["--eval-checkpoint", "junk.pt"], "junk.pt is not a checkpoint of this project"),
+        (["--eval-checkpoint", ck, "--env.history", "2"], "observation/action size 75/2"),
+        (["--resume", ck, "--eval-checkpoint", ck], "--resume and --eval-checkpoint exclude each other"),
     ]
     env = {**os.environ, "PYTHONPATH": REPO}
     procs = [subprocess.Popen([sys.executable, os.path.join(REPO, "sac.py"), *a], cwd=tmp_path,
