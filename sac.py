@@ -5,7 +5,7 @@
     python sac.py --real --residual    # the physical car
     python sac.py --resume runs/<run>/checkpoint.pt
     python sac.py --eval-checkpoint runs/<run>/checkpoint.pt
-    python sac.py --total-episodes 40  # the smallest run that updates (13-22 random episodes first)
+    python sac.py --total-episodes 10  # the smallest run that updates (2-5 random episodes first)
 
 The paper's schedule (Sec. IV): the car drives a whole episode with the current policy and no
 learning; then, while it is paused, the learner does as many gradient updates as the episode had
@@ -37,7 +37,7 @@ from torch.utils.tensorboard import SummaryWriter
 import envs
 
 ALGO = "sac"
-SMALLEST_RUN = "python sac.py --total-episodes 40"  # updates from episode 14 (23 with --residual)
+SMALLEST_RUN = "python sac.py --total-episodes 10"  # updates from episode 3 (6 with --residual)
 
 
 @dataclass
@@ -52,7 +52,7 @@ class Args:
     """use CUDA (an error if it is not available)"""
     total_episodes: int = 200
     """episodes to run (the paper's budget); with --resume, the run's new total. The smallest run
-    that updates: --total-episodes 40 (the random warm-up: 13 episodes, 22 with --residual)"""
+    that updates: --total-episodes 10 (the random warm-up: 2 episodes, 5 with --residual)"""
     residual: bool = False
     """residual learning (w_b = 1, Eq. 3): the learner's action is a correction added to the MPPI
     base action"""
@@ -94,10 +94,10 @@ class Args:
     batch_size: int = 256
     """the batch size of sample from the replay memory"""
     learning_starts: int = 500
-    """env steps of uniform random actions before the first update. Random driving hits the wall
-    within 20-40 steps, so 500 steps are the first 13 of the 200 episodes (22 with --residual; seed
-    1) and two batches of data; 2500 (5 full 500-step episodes, TD-MPC2's
-    seed_steps) would spend over half of the budget on random episodes"""
+    """env steps of uniform random actions before the first update: on the 3 m arena random
+    driving reaches the wall after a median of 180 steps (90 with --residual), so 500 steps are
+    the first 2 episodes (5 with --residual; seed 1) and two batches of data (TD-MPC2's 2500
+    seed steps would be the first 14 / 21)"""
     policy_lr: float = 3e-4
     """the learning rate of the policy network optimizer"""
     q_lr: float = 3e-4
