@@ -11,7 +11,8 @@ learning; then, while it is paused, the learner does as many gradient updates as
 steps (update-to-data ratio 1), once a random warm-up has filled the buffer. After a collision the
 env's MPPI reset policy drives the car out (reset-free), then the next episode starts.
 
-Top to bottom: Args, networks, replay buffer, checkpoints, setup, the loop, evaluation.
+Top to bottom: Args, networks, replay buffer, checkpoints, update rules, setup, the loop,
+evaluation.
 """
 from __future__ import annotations
 
@@ -309,6 +310,49 @@ def check_args(args: Args) -> dict | None:
     return ckpt
 
 
+# ------------------------------------------------------------------------------- update rules
+# One gradient update is these four, called in this order by the loop in main(); each is a
+# function so that a test can run it on a hand-made batch.
+def td_target(actor, qf1_target, qf2_target, next_obs, rewards, terminated, alpha, gamma):
+    """Soft Bellman target r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
+    a' ~ pi(s'). A collision (terminated) is the end of the MDP: its target is r alone; a
+    truncation is stored as not terminated and bootstraps."""
+    with torch.no_grad():
+        next_actions, next_log_pi, _ = actor.get_action(next_obs)
+        min_q_next = torch.min(qf1_target(next_obs, next_actions),
+                               qf2_target(next_obs, next_actions)) - alpha * next_log_pi
+        return rewards + (1 - terminated) * gamma * min_q_next
+
+
+def critic_loss(qf1, qf2, obs, actions, target):
+    """Sum of both critics' squared TD errors; also (Q1, Q2, loss1, loss2) for the logs."""
+    qf1_a_values, qf2_a_values = qf1(obs, actions), qf2(obs, actions)
+    qf1_loss = F.mse_loss(qf1_a_values, target)
+    qf2_loss = F.mse_loss(qf2_a_values, target)
+    return qf1_loss + qf2_loss, (qf1_a_values, qf2_a_values, qf1_loss, qf2_loss)
+
+
+def policy_loss(actor, qf1, qf2, obs, alpha):
+    """E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi(s) reparameterised: minimising it raises Q
+    and the entropy. Also log pi for the temperature loss."""
+    pi, log_pi, _ = actor.get_action(obs)
+    min_qf_pi = torch.min(qf1(obs, pi), qf2(obs, pi))
+    return (alpha * log_pi - min_qf_pi).mean(), log_pi
+
+
+def temperature_loss(log_alpha, log_pi, target_entropy):
+    """-alpha E[log pi + H_target]: alpha grows while the entropy -E[log pi] is below the
+    target and shrinks while it is above."""
+    return (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+
+
+def polyak_update(target_params, params, tau):
+    """target <- (1 - tau) target + tau online, all parameters in two foreach ops."""
+    with torch.no_grad():
+        torch._foreach_mul_(target_params, 1.0 - tau)
+        torch._foreach_add_(target_params, params, alpha=tau)
+
+
 # ---------------------------------------------------------------------------------------- main
 def main() -> None:
     args = tyro.cli(Args)
@@ -468,16 +512,10 @@ def main() -> None:
                     break
                 b_obs, b_next_obs, b_actions, b_rewards, b_terminated = rb.sample(args.batch_size)
                 alpha = log_alpha.detach().exp()
-                with torch.no_grad():  # soft Bellman target with the min of the two target critics
-                    next_actions, next_log_pi, _ = actor.get_action(b_next_obs)
-                    min_q_next = torch.min(qf1_target(b_next_obs, next_actions),
-                                           qf2_target(b_next_obs, next_actions)) - alpha * next_log_pi
-                    next_q_value = b_rewards + (1 - b_terminated) * args.gamma * min_q_next
-                qf1_a_values = qf1(b_obs, b_actions)
-                qf2_a_values = qf2(b_obs, b_actions)
-                qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-                qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-                qf_loss = qf1_loss + qf2_loss
+                next_q_value = td_target(actor, qf1_target, qf2_target, b_next_obs, b_rewards,
+                                         b_terminated, alpha, args.gamma)
+                qf_loss, (qf1_a_values, qf2_a_values, qf1_loss, qf2_loss) = critic_loss(
+                    qf1, qf2, b_obs, b_actions, next_q_value)
                 q_optimizer.zero_grad()
                 qf_loss.backward()
                 q_optimizer.step()
@@ -485,23 +523,19 @@ def main() -> None:
                 actor_loss = alpha_loss = torch.zeros((), device=device)
                 if num_updates % args.policy_frequency == 0:  # TD3-style delayed update, compensated
                     for _ in range(args.policy_frequency):
-                        pi, log_pi, _ = actor.get_action(b_obs)
-                        min_qf_pi = torch.min(qf1(b_obs, pi), qf2(b_obs, pi))
-                        actor_loss = (alpha * log_pi - min_qf_pi).mean()
+                        actor_loss, log_pi = policy_loss(actor, qf1, qf2, b_obs, alpha)
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
                         actor_optimizer.step()
                         if args.autotune:
-                            alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+                            alpha_loss = temperature_loss(log_alpha, log_pi, target_entropy)
                             a_optimizer.zero_grad()
                             alpha_loss.backward()
                             a_optimizer.step()
                             alpha = log_alpha.detach().exp()
 
                 if num_updates % args.target_network_frequency == 0:
-                    with torch.no_grad():  # Polyak averaging, all parameters in two foreach ops
-                        torch._foreach_mul_(q_target_params, 1.0 - args.tau)
-                        torch._foreach_add_(q_target_params, q_params, alpha=args.tau)
+                    polyak_update(q_target_params, q_params, args.tau)
                 stats += torch.stack([qf1_a_values.mean(), qf2_a_values.mean(), qf1_loss, qf2_loss,
                                       actor_loss, alpha_loss, alpha.squeeze()]).detach()
                 num_updates += 1

@@ -248,3 +248,126 @@ def test_bad_input_gives_one_line(tmp_path, trained):
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:") and msg in lines[0], (a, err)
     assert not os.path.exists(tmp_path / "runs")  # nothing was started
+
+
+# ------------------------------------------------------------------ the update rules, one by one
+# Tiny hand-made batches: critics of constant output (all weights 0, output bias c) give targets
+# that can be computed by hand; the actor's noise is replayed with the same torch seed.
+def const_q(c, obs_dim=3):
+    q = sac.SoftQNetwork(obs_dim, 2, 8)
+    with torch.no_grad():
+        for p in q.parameters():
+            p.zero_()
+        q.fc3.bias.fill_(c)
+    return q
+
+
+def small_actor(seed=0, obs_dim=3):
+    torch.manual_seed(seed)
+    return sac.Actor(obs_dim, 2, 16, np.array([-1.0, -0.4189]), np.array([3.0, 0.4189]))
+
+
+def log_pi_at(actor, obs, seed):
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        return actor.get_action(obs)[1]
+
+
+def test_td_target_collisions_end_the_mdp_and_truncations_bootstrap():
+    actor = small_actor()
+    next_obs = torch.tensor([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6], [0.7, 0.8, 0.9]])
+    rewards = torch.tensor([[1.0], [1.0], [-2.0]])
+    terminated = torch.tensor([[1.0], [0.0], [1.0]])  # row 1: a truncation (stored not terminated)
+    alpha, gamma, q5, q3 = 0.5, 0.9, const_q(5.0), const_q(3.0)
+    torch.manual_seed(7)
+    target = sac.td_target(actor, q5, q3, next_obs, rewards, terminated, alpha, gamma)
+    log_pi = log_pi_at(actor, next_obs, 7)  # the same a' ~ pi(s') as inside td_target
+    assert not target.requires_grad and target.shape == (3, 1)
+    assert target[0, 0].item() == 1.0 and target[2, 0].item() == -2.0  # the reward alone
+    # r + gamma (min(5, 3) - alpha log pi(a'|s'))
+    expected = 1.0 + 0.9 * (3.0 - 0.5 * log_pi[1, 0].item())
+    assert target[1, 0].item() == pytest.approx(expected, rel=1e-6)
+    assert abs(log_pi[1, 0].item()) > 0.1  # the entropy term is really in there
+
+
+def test_critic_loss_is_the_sum_of_both_mean_squared_td_errors():
+    obs, actions = torch.zeros(2, 3), torch.zeros(2, 2)
+    target = torch.tensor([[1.0], [3.0]])
+    q1, q2 = const_q(2.0), const_q(4.0)
+    loss, (v1, v2, l1, l2) = sac.critic_loss(q1, q2, obs, actions, target)
+    assert l1.item() == pytest.approx(1.0)  # ((2-1)^2 + (2-3)^2) / 2
+    assert l2.item() == pytest.approx(5.0)  # ((4-1)^2 + (4-3)^2) / 2
+    assert loss.item() == pytest.approx(6.0)
+    assert v1.tolist() == [[2.0], [2.0]] and v2.tolist() == [[4.0], [4.0]]
+    opt = torch.optim.SGD(list(q1.parameters()) + list(q2.parameters()), lr=0.1)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()  # both output biases move towards the mean target 2
+    assert q1.fc3.bias.item() == pytest.approx(2.0) and q2.fc3.bias.item() == pytest.approx(3.6)
+
+
+def test_policy_loss_value_uses_the_smaller_critic_and_alpha():
+    actor, obs, q5, q3 = small_actor(), torch.rand(4, 3), const_q(5.0), const_q(3.0)
+    torch.manual_seed(3)
+    loss, log_pi = sac.policy_loss(actor, q5, q3, obs, 0.5)
+    ref = log_pi_at(actor, obs, 3)
+    torch.testing.assert_close(log_pi.detach(), ref)
+    assert loss.item() == pytest.approx(0.5 * ref.mean().item() - 3.0, rel=1e-6)
+
+
+def actor_step(actor, qf1, qf2, obs, alpha, lr=1e-2):
+    opt = torch.optim.SGD(actor.parameters(), lr=lr)
+    torch.manual_seed(11)
+    loss, _ = sac.policy_loss(actor, qf1, qf2, obs, alpha)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
+def q_and_log_pi(actor, qf1, qf2, obs):
+    """min Q(s, a) and log pi(a|s) with the noise actor_step used."""
+    torch.manual_seed(11)
+    with torch.no_grad():
+        a, log_pi, _ = actor.get_action(obs)
+        return torch.min(qf1(obs, a), qf2(obs, a)).mean().item(), log_pi.mean().item()
+
+
+def test_one_actor_step_raises_q_on_a_fixed_batch():
+    torch.manual_seed(0)
+    qf1, qf2 = sac.SoftQNetwork(3, 2, 16), sac.SoftQNetwork(3, 2, 16)
+    actor, obs = small_actor(1), torch.rand(32, 3)
+    before, _ = q_and_log_pi(actor, qf1, qf2, obs)
+    actor_step(actor, qf1, qf2, obs, alpha=0.0)
+    after, _ = q_and_log_pi(actor, qf1, qf2, obs)
+    assert after > before + 1e-5
+
+
+def test_one_actor_step_raises_the_entropy_when_q_is_flat():
+    q = const_q(1.0)
+    actor, obs = small_actor(2), torch.rand(32, 3)
+    _, before = q_and_log_pi(actor, q, q, obs)
+    actor_step(actor, q, q, obs, alpha=1.0)
+    _, after = q_and_log_pi(actor, q, q, obs)
+    assert after < before - 1e-4  # lower log-probability: more entropy
+
+
+@pytest.mark.parametrize("log_pi, grows", [(3.0, True), (0.0, False)])
+def test_temperature_moves_towards_the_target_entropy(log_pi, grows):
+    # target entropy -|A| = -2; entropy -E[log pi] = -3 is below it (alpha must grow),
+    # entropy 0 is above it (alpha must shrink)
+    log_alpha = torch.tensor([np.log(2.0)], dtype=torch.float32, requires_grad=True)
+    lp = torch.full((5, 1), log_pi, requires_grad=True)
+    loss = sac.temperature_loss(log_alpha, lp, -2.0)
+    assert loss.item() == pytest.approx(-2.0 * (log_pi - 2.0), rel=1e-6)  # -alpha (log pi + H)
+    loss.backward()
+    assert lp.grad is None  # the temperature loss does not train the actor
+    opt = torch.optim.SGD([log_alpha], lr=0.1)
+    opt.step()
+    assert (log_alpha.item() > np.log(2.0)) == grows and log_alpha.item() != pytest.approx(np.log(2.0))
+
+
+def test_polyak_update_moves_the_targets_by_tau():
+    target, online = [torch.zeros(3), torch.full((2,), 4.0)], [torch.full((3,), 10.0), torch.zeros(2)]
+    sac.polyak_update(target, online, 0.1)
+    assert target[0].tolist() == pytest.approx([1.0] * 3) and target[1].tolist() == pytest.approx([3.6] * 2)
+    assert online[0].tolist() == [10.0] * 3  # the online network is untouched
