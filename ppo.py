@@ -296,6 +296,30 @@ def gae(rollout: list[dict], gamma: float, lam: float):
     return np.concatenate(advs), np.concatenate(rets)
 
 
+def clipped_surrogate(ratio, adv, clip_coef):
+    """The PPO-clip loss -E[min(r A, clip(r, 1 - eps, 1 + eps) A)], r = pi / pi_old: the ratio
+    gets no gradient once it has moved beyond 1 +- eps in the direction A favours."""
+    return torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean()
+
+
+def value_loss(newvalue, old_values, returns, clip_coef, clip):
+    """0.5 E[(V - R)^2]; with ``clip`` (CleanRL's) the larger of that and the error of V kept
+    within old V +- eps, so that one update cannot move the value far from the old one."""
+    if not clip:
+        return 0.5 * ((newvalue - returns) ** 2).mean()
+    v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
+    return 0.5 * torch.max((newvalue - returns) ** 2, (v_clipped - returns) ** 2).mean()
+
+
+def episode_bootstrap(agent, final_obs, terminated: bool, device) -> float:
+    """The value after an episode's last step: 0 after a collision (the MDP ended there),
+    V(final obs) after a truncation (the car drives on; only the time limit cut it)."""
+    if terminated:
+        return 0.0
+    with torch.no_grad():
+        return agent.get_value(torch.as_tensor(final_obs, device=device)[None]).item()
+
+
 def ppo_update(agent, optimizer, rollout, args, device) -> dict:
     b_obs = torch.as_tensor(np.concatenate([ep["obs"] for ep in rollout]), device=device)
     b_actions = torch.as_tensor(np.concatenate([ep["actions"] for ep in rollout]), device=device)
@@ -320,17 +344,9 @@ def ppo_update(agent, optimizer, rollout, args, device) -> dict:
             mb_adv = b_advantages[mb_inds]
             if args.norm_adv and len(mb_inds) > 1:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            # clipped surrogate objective
-            pg_loss = torch.max(-mb_adv * ratio,
-                                -mb_adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-            newvalue = newvalue.view(-1)
-            if args.clip_vloss:
-                v_unclipped = (newvalue - b_returns[mb_inds]) ** 2
-                v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds],
-                                                            -args.clip_coef, args.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_returns[mb_inds]) ** 2).mean()
-            else:
-                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+            pg_loss = clipped_surrogate(ratio, mb_adv, args.clip_coef)
+            v_loss = value_loss(newvalue.view(-1), b_values[mb_inds], b_returns[mb_inds],
+                                args.clip_coef, args.clip_vloss)
             entropy_loss = entropy.mean()
             loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
             optimizer.zero_grad()
@@ -600,10 +616,7 @@ def main() -> None:
                     obs[i] = next_obs
                     continue
                 # the episode is over: a truncation bootstraps from V(final obs), a collision not
-                bootstrap = 0.0
-                if truncated and not terminated:
-                    with torch.no_grad():
-                        bootstrap = agent.get_value(torch.as_tensor(next_obs, device=device)[None]).item()
+                bootstrap = episode_bootstrap(agent, next_obs, terminated, device)
                 length = len(e["rewards"])
                 rollout.append({"obs": np.stack(e["obs"]), "actions": np.stack(e["actions"]),
                                 "logprobs": np.asarray(e["logprobs"], np.float32),

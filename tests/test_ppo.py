@@ -206,3 +206,89 @@ def test_checkpoint_of_another_size_is_refused(trained, tmp_path):
     p = run(tmp_path, "--eval-checkpoint", path, "--env.history", "2")
     assert p.returncode != 0
     assert p.stderr.strip().startswith("error:") and "observation/action size 75/2" in p.stderr
+
+
+# ------------------------------------------------------------------ the update rules, one by one
+def test_gae_with_lambda_below_one_by_hand():
+    # a collision after 3 steps (bootstrap 0), then a truncated episode (bootstrap V = 3)
+    collision = {"rewards": np.array([1.0, 0.0, 2.0]), "values": np.array([0.5, 1.0, 0.5]),
+                 "bootstrap": 0.0}
+    truncated = {"rewards": np.array([1.0, 1.0]), "values": np.array([2.0, 1.0]), "bootstrap": 3.0}
+    adv, ret = ppo.gae([collision, truncated], gamma=0.9, lam=0.5)
+    # deltas r + 0.9 V' - V: [1.4, -0.55, 1.5] (V' = 0 after the collision), [-0.1, 2.7];
+    # A_t = delta_t + 0.9 * 0.5 * A_{t+1} within each episode
+    np.testing.assert_allclose(adv, [1.45625, 0.125, 1.5, 1.115, 2.7], rtol=1e-12)
+    np.testing.assert_allclose(ret, [1.95625, 1.125, 2.0, 3.115, 3.7], rtol=1e-12)
+
+
+def constant_value_agent(v):
+    agent = ppo.Agent(3, 2, 8)
+    with torch.no_grad():
+        agent.critic[-1].weight.zero_()
+        agent.critic[-1].bias.fill_(v)
+    return agent
+
+
+def test_collisions_never_bootstrap_and_truncations_do():
+    agent = constant_value_agent(4.5)
+    assert ppo.episode_bootstrap(agent, np.ones(3, np.float32), True, "cpu") == 0.0
+    assert ppo.episode_bootstrap(agent, np.ones(3, np.float32), False, "cpu") == pytest.approx(4.5)
+
+
+def test_clipped_surrogate_by_hand_and_no_gradient_beyond_the_clip():
+    ratio = torch.tensor([1.5, 1.1, 0.5, 1.3], requires_grad=True)
+    adv = torch.tensor([2.0, 1.0, -1.0, -1.0])
+    loss = ppo.clipped_surrogate(ratio, adv, 0.2)
+    # -min(r A, clip(r) A): -2.4 (capped at 1 + eps), -1.1, 0.8 (capped at 1 - eps), 1.3
+    # (a bad action made more likely is not capped: the pessimistic bound)
+    assert loss.item() == pytest.approx((-2.4 - 1.1 + 0.8 + 1.3) / 4)
+    loss.backward()
+    np.testing.assert_allclose(ratio.grad.numpy(), [0.0, -0.25, 0.0, 0.25])
+
+
+@pytest.mark.parametrize("clip, expected", [(True, 0.5 * (7.84 + 2.25) / 2),
+                                            (False, 0.5 * (1.0 + 2.25) / 2)])
+def test_value_loss_by_hand(clip, expected):
+    new, old, ret = torch.tensor([2.0, -1.0]), torch.zeros(2), torch.tensor([3.0, 0.5])
+    # clipped: V kept within old +- 0.2 -> [0.2, -0.2]; per element the larger squared error:
+    # max(1, 2.8^2) = 7.84 and max(1.5^2, 0.7^2) = 2.25
+    assert ppo.value_loss(new, old, ret, 0.2, clip).item() == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_one_surrogate_step_follows_the_sign_of_the_advantage(sign):
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    obs, actions = torch.rand(4, 3), torch.rand(4, 2)
+    with torch.no_grad():
+        _, old, _, _ = agent.get_action_and_value(obs, actions)
+    opt = torch.optim.SGD(agent.parameters(), lr=0.05)
+    _, new, _, _ = agent.get_action_and_value(obs, actions)
+    loss = ppo.clipped_surrogate((new - old).exp(), torch.full((4,), sign), 0.2)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    with torch.no_grad():
+        _, after, _, _ = agent.get_action_and_value(obs, actions)
+    assert ((after - old) * sign > 1e-4).all()  # every action more likely if A > 0, less if A < 0
+
+
+def test_ppo_update_makes_the_better_action_more_likely():
+    # one state, two actions; the first earns 1, the second 0 (gamma 0: A = r - V)
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    obs = np.zeros((8, 3), np.float32)
+    actions = np.tile(np.array([[0.5, 0.0], [-0.5, 0.0]], np.float32), (4, 1))
+    with torch.no_grad():
+        _, logp, _, value = agent.get_action_and_value(torch.as_tensor(obs), torch.as_tensor(actions))
+    rollout = [{"obs": obs, "actions": actions, "logprobs": logp.numpy(),
+                "values": value[:, 0].numpy(), "rewards": np.tile([1.0, 0.0], 4).astype(np.float32),
+                "bootstrap": 0.0}]
+    args = ppo.Args(gamma=0.0, gae_lambda=0.95, minibatch_size=8, update_epochs=3)
+    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-2), rollout, args, "cpu")
+    with torch.no_grad():
+        _, after, _, _ = agent.get_action_and_value(torch.as_tensor(obs[:2]), torch.as_tensor(actions[:2]))
+    # (the std may shrink and raise both: the good one gains on the bad one, the mean moves to it)
+    assert (after[0] - after[1]) - (logp[0] - logp[1]) > 1e-2
+    with torch.no_grad():
+        assert agent.actor_mean(torch.zeros(1, 3))[0, 0] > 0.01
