@@ -213,3 +213,91 @@ def test_render_draws_the_arena_the_car_and_the_scan():
     assert car.sum() > 50 and scan.sum() > 200 and wall.sum() > 500
     rows, cols = np.nonzero(car)
     assert rows.mean() > 250  # the car starts below the centre (y = -0.75)
+
+
+# ------------------------------------------------- a scripted car: every reading known in advance
+class ScriptedCar:
+    """Answers start/resume/step with the next reading of a script and records the commands,
+    so that a test knows the state before and after every step."""
+
+    def __init__(self, start, steps, resume=None):
+        self.start_reading, self.steps, self.resume_reading = start, list(steps), resume
+        self.commands = []
+
+    def start(self, seed):
+        return self.start_reading
+
+    def step(self, speed, steering):
+        self.commands.append((speed, steering))
+        return self.steps.pop(0)
+
+    def hold(self):
+        pass
+
+    def resume(self):
+        return self.resume_reading
+
+    def close(self):
+        pass
+
+    def info(self):
+        return {}
+
+
+def reading(speed, hit=False, ahead=3.0):
+    """A reading of that speed; ``hit``: beam 0 at 5 cm (the scripted indicator's collision);
+    ``ahead``: the range straight ahead (beam 540)."""
+    scan = np.full(1081, 3.0)
+    scan[0] = 0.05 if hit else 3.0
+    scan[540] = ahead
+    return envs.Reading(speed=speed, steering=0.0, yaw_rate=0.0, accel_x=0.0, accel_y=0.0,
+                        scan=scan, stamp=0.0)
+
+
+def scripted_env(car, base=(1.0, 0.1), **kw):
+    return envs.ResetFreeEnv(car, EnvConfig(**kw), StandIn(base), lambda scan: bool(scan[0] < 0.1))
+
+
+def test_reward_weights_and_collision_are_those_of_the_state_reached():
+    # speeds 0.5 (start) -> 1.0 -> 2.0 -> -1.5 with a collision: every reward must use the new
+    # speed and the new indicator, never the previous ones
+    car = ScriptedCar(reading(0.5), [reading(1.0), reading(2.0), reading(-1.5, hit=True)])
+    env = scripted_env(car, w_v=0.5, w_c=3.0)
+    env.reset(seed=0)
+    rewards, terms = [], []
+    for _ in range(3):
+        _, r, term, trunc, info = env.step(np.array([2.0, 0.0]))
+        rewards.append(r)
+        terms.append(term)
+    # w_v v: 0.5, 1.0; then w_v v - w_c |v| I = -0.75 - 4.5
+    assert rewards == pytest.approx([0.5, 1.0, -5.25])
+    assert terms == [False, False, True] and info["speed"] == -1.5
+
+
+def test_history_is_oldest_first():
+    car = ScriptedCar(reading(0.5), [reading(1.0), reading(2.0), reading(-1.0)])
+    env = scripted_env(car)
+    obs, _ = env.reset(seed=0)
+    norm = lambda v: (v - SPEED_BOUNDS[0]) / (SPEED_BOUNDS[1] - SPEED_BOUNDS[0])  # noqa: E731
+    assert obs[[0, 25, 50]] == pytest.approx([norm(0.5)] * 3)  # filled with the first reading
+    obs, *_ = env.step(np.zeros(2))
+    assert obs[[0, 25, 50]] == pytest.approx([norm(0.5), norm(0.5), norm(1.0)])
+    obs, *_ = env.step(np.zeros(2))
+    obs, *_ = env.step(np.zeros(2))
+    assert obs[[0, 25, 50]] == pytest.approx([norm(1.0), norm(2.0), norm(-1.0)])
+
+
+def test_restart_needs_consecutive_clear_steps_without_collision_or_a_wall_ahead():
+    # after the collision the reset drives the base action; the clear count restarts on a
+    # collision and on a return closer than 0.45 m straight ahead; a NaN ahead is free
+    drive_out = [reading(-0.5), reading(-0.5, hit=True), reading(-0.5), reading(-0.5, ahead=0.3),
+                 reading(-0.5, ahead=np.nan), reading(-0.5), reading(-0.5), reading(-0.5)]
+    car = ScriptedCar(reading(0.5), [reading(1.0, hit=True)] + drive_out,
+                      resume=reading(0.0, hit=True))
+    env = scripted_env(car, base=(-1.0, 0.2), restart_clear_steps=3)
+    env.reset(seed=0)
+    assert env.step(np.array([2.0, 0.0]))[2]  # the collision
+    _, info = env.reset()
+    # clear counts 1, 0, 1, 0, 1, 2, 3: seven steps (of the eight scripted), all with the base action
+    assert info["reset_steps"] == 7 and not info["reset_timeout"] and not info["collision"]
+    assert car.commands[1:] == [(-1.0, 0.2)] * 7
