@@ -248,3 +248,32 @@ def test_framer_keeps_what_follows_a_boundary_and_gives_up_on_endless_data():
         framer.feed(b"0" * 14)
     assert not framer.buf
     assert hokuyo.ReplyFramer(max_buffer=16).feed(b"0" * 13) == []  # 16 bytes held: not yet
+
+
+def test_decoder_drops_a_zero_length_header_as_soon_as_it_is_complete():
+    dec = vesc.FrameDecoder()
+    assert dec.feed(b"\x02\x00") == [] and not dec.buf and dec.dropped == 2
+    dec = vesc.FrameDecoder()
+    assert dec.feed(b"\x03\x00\x00") == [] and not dec.buf and dec.dropped == 3
+
+
+def test_default_imu_mask_requests_all_sixteen_fields():
+    assert vesc.get_imu_data()[2:5] == bytes((65, 0xFF, 0xFF))
+    p = vesc.encode_imu(vesc.Imu(q3=0.5))
+    assert len(p) == 3 + 16 * 4 and p[-4:] == struct.pack(">f", 0.5)
+    assert vesc.encode_imu(vesc.Imu(), 0, controller_id=9) == bytes((65, 0, 0, 9))
+
+
+def test_values_keep_integer_fields_integer_and_a_missing_status_is_zero():
+    v = vesc.parse_values(vesc.encode_values(vesc.Values(rpm=-9228, fault_code=3, tachometer=5)))
+    assert type(v.rpm) is int and type(v.fault_code) is int and type(v.tachometer) is int
+    assert v.status == 0 and vesc.encode_values(vesc.Values(), 74)[-1] == 0
+
+
+def test_fw_version_edge_layouts():
+    fw = vesc.parse_fw_version(bytes((0, 5, 2)))  # versions only
+    assert (fw.major, fw.minor, fw.hw_name, fw.uuid) == (5, 2, "", b"")
+    fw = vesc.parse_fw_version(vesc.encode_fw_version(6, 5, "", bytes(range(1, 13))))
+    assert fw.hw_name == "" and fw.uuid == bytes(range(1, 13))  # an empty name, then the uuid
+    assert vesc.encode_fw_version(1, 2, "x", b"\x07")[5:18] == b"\x07" + bytes(12)  # zero-padded
+    assert vesc.parse_fw_version(bytes((0, 1, 2)) + "é".encode() + b"\x00").hw_name == "\ufffd\ufffd"

@@ -1,0 +1,166 @@
+"""Mutation testing with mutmut (requirements-dev.txt): how many small deliberate bugs in a
+module the fast tests catch, per module, with the survivors listed.
+
+    nice -n 10 python tools/mutation.py vesc            # one target (a few minutes)
+    nice -n 10 python tools/mutation.py vesc hokuyo mdp
+    nice -n 10 python tools/mutation.py                 # every target (slow: see the README)
+    python tools/mutation.py --list
+
+Each target mutates one file (only the functions named by its patterns, where it has any) and
+runs only the fast tests that exercise it: no end-to-end script runs, no device emulators.
+The run happens in a scratch copy of the working tree (/tmp/mutation/<target>), never in the
+repository, because mutmut writes its mutants and its config next to the code. Not part of
+CI: a run takes minutes to hours. Exit status 0 when every target reaches --min-score.
+Timeouts count as killed (mutmut's rule: the mutant made the tests hang).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CODE = ["envs", "hardware", "mppi.py", "sac.py", "ppo.py", "tdmpc2.py"]
+
+SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperature or polyak "
+            "or log_prob or scales or replay_buffer")
+PPO_UNIT = "hand or bootstrap or surrogate or better or action_mapping or gae"
+
+# name -> (file to mutate, pytest arguments, mutant-name patterns (None: the whole file))
+TARGETS = {
+    "vesc": ("hardware/vesc.py", ["tests/test_vesc.py", "tests/test_codecs_strict.py"],
+             # the codec and the conversions; VescSerial is the I/O thread (tests/test_car.py)
+             ["hardware.vesc.x_*", "hardware.vesc.xǁFrameDecoderǁ*"]),
+    "hokuyo": ("hardware/hokuyo.py",
+               ["tests/test_hokuyo.py", "tests/test_codecs_strict.py", "-k",
+                "not client and not emulator"],
+               # the SCIP codec; HokuyoClient is the TCP client (emulator tests)
+               ["hardware.hokuyo.x_*", "hardware.hokuyo.xǁReplyFramerǁ*",
+                "hardware.hokuyo.xǁReplyǁ*"]),
+    "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker and not render"], None),
+    "config": ("envs/config.py", ["tests/test_mdp.py", "-k", "bad_settings"], None),
+    "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
+    "sac": ("sac.py", ["tests/test_sac.py", "-k", SAC_UNIT],
+            [f"sac.x_{f}__mutmut_*" for f in ("td_target", "critic_loss", "policy_loss",
+                                              "temperature_loss", "polyak_update")]),
+    "ppo": ("ppo.py", ["tests/test_ppo.py", "-k", PPO_UNIT],
+            [f"ppo.x_{f}__mutmut_*" for f in ("gae", "clipped_surrogate", "value_loss",
+                                              "episode_bootstrap", "ppo_update")]),
+}
+
+
+def setup_cfg(path: str, tests: list[str]) -> str:
+    def lines(items):
+        return "".join(f"\n    {x}" for x in items)
+    return (f"[mutmut]\nsource_paths ={lines(CODE)}\nonly_mutate =\n    {path}\n"
+            f"also_copy ={lines(['pytest.ini'])}\n"
+            f"pytest_add_cli_args_test_selection ={lines(tests)}\n"
+            # torch and the threads of the codec tests: fork each mutant from a clean server
+            "process_isolation = forkserver\n"
+            # a mutant that loops forever (i += 1 -> i = 1 in a decoder) is stopped after 4x
+            # the tests' own time, not mutmut's 15x: on a shared machine 15x is many minutes
+            "timeout_multiplier = 4.0\n")
+
+
+def scratch_copy(target: str) -> str:
+    """The tracked and untracked (not ignored) files of the working tree, copied."""
+    work = os.path.join("/tmp/mutation", target)
+    shutil.rmtree(work, ignore_errors=True)
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        if os.path.isfile(os.path.join(REPO, f)):
+            os.makedirs(os.path.join(work, os.path.dirname(f)), exist_ok=True)
+            shutil.copy2(os.path.join(REPO, f), os.path.join(work, f))
+    return work
+
+
+def run_target(target: str, children: int) -> dict:
+    path, tests, patterns = TARGETS[target]
+    work = scratch_copy(target)
+    with open(os.path.join(work, "setup.cfg"), "w") as f:
+        f.write(setup_cfg(path, tests))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    t0 = time.time()
+    p = subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(children),
+                        *(patterns or [])], cwd=work, env=env, capture_output=True, text=True)
+    seconds = time.time() - t0
+    if p.returncode != 0:
+        sys.exit(f"error: mutmut failed on {target} (see {work}):\n{(p.stdout + p.stderr)[-3000:]}")
+    res = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=work,
+                         capture_output=True, text=True, check=True).stdout
+    status = dict(re.findall(r"^\s+(\S+): (.+)$", res, re.M))
+    if patterns:  # mutmut generates mutants for the whole file; count the selected ones
+        rx = re.compile("|".join(re.escape(x).replace(r"\*", ".*") for x in patterns) + "$")
+        status = {k: v for k, v in status.items() if rx.match(k)}
+    killed = sum(v in ("killed", "timeout", "caught by type check") for v in status.values())
+    timeouts = sum(v == "timeout" for v in status.values())
+    counted = sum(v not in ("skipped", "not checked") for v in status.values())
+    survivors = sorted(k for k, v in status.items() if v not in ("killed", "timeout", "skipped",
+                                                                  "caught by type check"))
+    diffs = {k: mutant_diff(k, work) for k in survivors}
+    # a survivor that only rewrites the text of a raised error's message is counted apart:
+    # the tests check which error is raised, not its wording
+    message = [k for k in survivors if is_message_only(diffs[k])]
+    return {"target": target, "file": path, "killed": killed, "counted": counted,
+            "timeouts": timeouts, "score": 100.0 * killed / max(counted, 1), "seconds": seconds,
+            "message": len(message),
+            "score_behaviour": 100.0 * killed / max(counted - len(message), 1),
+            "survivors": [(k, status[k], k in message, diffs[k]) for k in survivors]}
+
+
+def mutant_diff(name: str, work: str) -> list[str]:
+    """The changed lines of one mutant (- original, + mutant)."""
+    out = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=work,
+                         capture_output=True, text=True).stdout
+    return [x for x in out.splitlines() if x[:1] in "-+" and x[:3] not in ("---", "+++")]
+
+
+def is_message_only(diff: list[str]) -> bool:
+    removed = [x[1:].strip() for x in diff if x.startswith("-")]
+    return bool(removed) and removed[0].startswith("raise ")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("targets", nargs="*", help=f"some of: {', '.join(TARGETS)} (default: all)")
+    ap.add_argument("--list", action="store_true", help="list the targets and exit")
+    ap.add_argument("--children", type=int, default=1, help="mutants tested in parallel")
+    ap.add_argument("--min-score", type=float, default=90.0,
+                    help="percent per target, message-text mutants not counted")
+    ap.add_argument("--diffs", action="store_true", help="print each survivor's diff")
+    a = ap.parse_args()
+    if a.list:
+        for name, (path, tests, patterns) in TARGETS.items():
+            print(f"{name:8s} {path:20s} {' '.join(tests)}")
+        return
+    unknown = [t for t in a.targets if t not in TARGETS]
+    if unknown:
+        sys.exit(f"error: unknown target {unknown[0]!r}; choose from {', '.join(TARGETS)}")
+    if a.children < 1:
+        sys.exit(f"error: --children must be >= 1, got {a.children}")
+    try:
+        import mutmut  # noqa: F401
+    except ImportError:
+        sys.exit("error: mutmut is not installed: pip install -r requirements-dev.txt")
+    results = []
+    for target in a.targets or list(TARGETS):
+        r = run_target(target, a.children)
+        results.append(r)
+        print(f"{r['target']:8s} {r['file']:20s} {r['killed']:4d}/{r['counted']:<4d} killed "
+              f"{r['score']:5.1f}% ({r['timeouts']} by timeout); {r['score_behaviour']:5.1f}% "
+              f"without the {r['message']} message-text mutants; {r['seconds'] / 60:.1f} min",
+              flush=True)
+        for name, status, message, diff in r["survivors"]:
+            print(f"    {status}{' (message text)' if message else ''}: {name}")
+            if a.diffs:
+                print("\n".join("        " + x for x in diff))
+    sys.exit(0 if all(r["score_behaviour"] >= a.min_score for r in results) else 1)
+
+
+if __name__ == "__main__":
+    main()
