@@ -30,19 +30,26 @@ SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperatur
             "or log_prob or scales or replay_buffer")
 PPO_UNIT = "hand or bootstrap or surrogate or better or action_mapping or gae"
 
+# the codecs' fuzz tests of 500-2000 examples each: a minute per mutant of the decoder under
+# load; left out, they can only lower the score (their decisive cases are explicit tests)
+SLOW_PROPERTIES = ["random_bytes_never_raises", "frame_between_garbage", "corrupted_or_truncated",
+                   "only_raise_their_error", "split_across_arbitrary_reads", "raise_only_scip_error"]
+
 # name -> (file to mutate, pytest arguments, mutant-name patterns (None: the whole file))
 TARGETS = {
-    "vesc": ("hardware/vesc.py", ["tests/test_vesc.py", "tests/test_codecs_strict.py"],
+    "vesc": ("hardware/vesc.py", ["tests/test_vesc.py", "tests/test_codecs_strict.py", "-k",
+                                  "not " + " and not ".join(SLOW_PROPERTIES)],
              # the codec and the conversions; VescSerial is the I/O thread (tests/test_car.py)
              ["hardware.vesc.x_*", "hardware.vesc.xǁFrameDecoderǁ*"]),
     "hokuyo": ("hardware/hokuyo.py",
                ["tests/test_hokuyo.py", "tests/test_codecs_strict.py", "-k",
-                "not client and not emulator"],
+                "not client and not emulator and not " + " and not ".join(SLOW_PROPERTIES)],
                # the SCIP codec; HokuyoClient is the TCP client (emulator tests)
                ["hardware.hokuyo.x_*", "hardware.hokuyo.xǁReplyFramerǁ*",
                 "hardware.hokuyo.xǁReplyǁ*"]),
     "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker and not render"], None),
-    "config": ("envs/config.py", ["tests/test_mdp.py", "-k", "bad_settings"], None),
+    "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
+                                  "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
     "sac": ("sac.py", ["tests/test_sac.py", "-k", SAC_UNIT],
             [f"sac.x_{f}__mutmut_*" for f in ("td_target", "critic_loss", "policy_loss",
@@ -61,9 +68,10 @@ def setup_cfg(path: str, tests: list[str]) -> str:
             f"pytest_add_cli_args_test_selection ={lines(tests)}\n"
             # torch and the threads of the codec tests: fork each mutant from a clean server
             "process_isolation = forkserver\n"
-            # a mutant that loops forever (i += 1 -> i = 1 in a decoder) is stopped after 4x
-            # the tests' own time, not mutmut's 15x: on a shared machine 15x is many minutes
-            "timeout_multiplier = 4.0\n")
+            # a mutant is stopped after 3 x (its tests' time + 10 s) of wall time (mutmut: 15 x
+            # (time + 1 s)): a loop made endless (i += 1 -> i = 1) costs 30 s, not minutes, and
+            # a fast test forked on a loaded machine still gets 30 s, so no false timeouts
+            "timeout_multiplier = 3.0\ntimeout_constant = 10.0\n")
 
 
 def scratch_copy(target: str) -> str:
