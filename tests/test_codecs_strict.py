@@ -277,3 +277,26 @@ def test_fw_version_edge_layouts():
     assert fw.hw_name == "" and fw.uuid == bytes(range(1, 13))  # an empty name, then the uuid
     assert vesc.encode_fw_version(1, 2, "x", b"\x07")[5:18] == b"\x07" + bytes(12)  # zero-padded
     assert vesc.parse_fw_version(bytes((0, 1, 2)) + "é".encode() + b"\x00").hw_name == "\ufffd\ufffd"
+
+
+def test_decoder_counts_every_dropped_byte_of_bad_frames_and_goes_on_in_the_same_read():
+    # twice each way a frame can be bad, then a good frame: the good one comes out of the same
+    # feed, and the counters add up byte by byte (a false header drops only its start byte)
+    bad_stop = GET_VALUES[:-1] + b"\x00"   # 6 bytes, none of them a frame start afterwards
+    dec = vesc.FrameDecoder()
+    assert dec.feed(bad_stop * 2 + GET_VALUES) == [b"\x04"]
+    assert dec.dropped == 12 and dec.crc_errors == 0 and not dec.buf
+    bad_crc = GET_VALUES[:4] + b"\x85\x03"  # the stop byte 0x03 then reads as a long header
+    dec = vesc.FrameDecoder()
+    assert dec.feed(bad_crc * 2 + GET_VALUES) == [b"\x04"]
+    assert dec.dropped == 12 and dec.crc_errors == 2 and dec.consecutive_crc_errors == 0
+    dec = vesc.FrameDecoder()
+    assert dec.feed(b"\x02\x00" * 2 + GET_VALUES * 3) == [b"\x04"] * 3
+    assert dec.dropped == 4 and dec.frames == 3
+
+
+def test_flush_keeps_the_frames_found_between_two_false_headers():
+    dec = vesc.FrameDecoder()
+    false = b"\x03\x01\x00"  # announces 256 bytes that never come
+    assert dec.feed(false + vesc.alive() + false + GET_VALUES) == []
+    assert dec.flush() == [bytes((vesc.ALIVE,)), b"\x04"] and not dec.buf
