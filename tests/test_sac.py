@@ -273,14 +273,15 @@ def log_pi_at(actor, obs, seed):
         return actor.get_action(obs)[1]
 
 
-def test_td_target_collisions_end_the_mdp_and_truncations_bootstrap():
+@pytest.mark.parametrize("c1, c2", [(5.0, 3.0), (3.0, 5.0)])  # either critic the smaller
+def test_td_target_collisions_end_the_mdp_and_truncations_bootstrap(c1, c2):
     actor = small_actor()
     next_obs = torch.tensor([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6], [0.7, 0.8, 0.9]])
     rewards = torch.tensor([[1.0], [1.0], [-2.0]])
     terminated = torch.tensor([[1.0], [0.0], [1.0]])  # row 1: a truncation (stored not terminated)
-    alpha, gamma, q5, q3 = 0.5, 0.9, const_q(5.0), const_q(3.0)
+    alpha, gamma, q1, q2 = 0.5, 0.9, const_q(c1), const_q(c2)
     torch.manual_seed(7)
-    target = sac.td_target(actor, q5, q3, next_obs, rewards, terminated, alpha, gamma)
+    target = sac.td_target(actor, q1, q2, next_obs, rewards, terminated, alpha, gamma)
     log_pi = log_pi_at(actor, next_obs, 7)  # the same a' ~ pi(s') as inside td_target
     assert not target.requires_grad and target.shape == (3, 1)
     assert target[0, 0].item() == 1.0 and target[2, 0].item() == -2.0  # the reward alone
@@ -306,10 +307,11 @@ def test_critic_loss_is_the_sum_of_both_mean_squared_td_errors():
     assert q1.fc3.bias.item() == pytest.approx(2.0) and q2.fc3.bias.item() == pytest.approx(3.6)
 
 
-def test_policy_loss_value_uses_the_smaller_critic_and_alpha():
-    actor, obs, q5, q3 = small_actor(), torch.rand(4, 3), const_q(5.0), const_q(3.0)
+@pytest.mark.parametrize("c1, c2", [(5.0, 3.0), (3.0, 5.0)])
+def test_policy_loss_value_uses_the_smaller_critic_and_alpha(c1, c2):
+    actor, obs, q1, q2 = small_actor(), torch.rand(4, 3), const_q(c1), const_q(c2)
     torch.manual_seed(3)
-    loss, log_pi = sac.policy_loss(actor, q5, q3, obs, 0.5)
+    loss, log_pi = sac.policy_loss(actor, q1, q2, obs, 0.5)
     ref = log_pi_at(actor, obs, 3)
     torch.testing.assert_close(log_pi.detach(), ref)
     assert loss.item() == pytest.approx(0.5 * ref.mean().item() - 3.0, rel=1e-6)
