@@ -9,16 +9,16 @@ ACCEPTED = [{"num_beams": 1081}, {"steer_max": 0.4189 + 1e-9}, {"wall_radius": 0
             {"w_v": 0.0, "w_c": 0.0, "collision_margin": 0.0, "obs_delay": 0},
             {"speed_min": 2.99, "speed_max": 3.0}, {"tyre_model": "linear"},
             {"tyre_model": "saturating"}]
-REFUSED = [({"num_beams": 1082}, "num_beams must be <= 1081"),
-           ({"steer_max": 0.4190}, "steer_max must be <= 0.4189"),
-           ({"wall_radius": 0.599}, "wall_radius must be >= 0.6"),
+REFUSED = [({"num_beams": 1082}, "--env.num-beams must be <= 1081"),
+           ({"steer_max": 0.4190}, "--env.steer-max must be <= 0.4189"),
+           ({"wall_radius": 0.599}, "--env.wall-radius must be >= 0.6"),
            ({"inner_radius": 0.71, "wall_radius": 1.5}, "narrower than 0.8 m"),
            ({"inner_radius": 0.5, "wall_radius": 1.2}, "narrower than 0.8 m"),
-           ({"speed_min": 3.0, "speed_max": 3.0}, "speed_min"),
-           ({"w_v": float("inf")}, "w_v must be finite"),
-           ({"history": 0}, "history must be > 0"),
-           ({"w_c": -1e-9}, "w_c must be >= 0"),
-           ({"tyre_model": "Linear"}, "tyre_model")]
+           ({"speed_min": 3.0, "speed_max": 3.0}, "--env.speed-min"),
+           ({"w_v": float("inf")}, "--env.w-v must be finite"),
+           ({"history": 0}, "--env.history must be > 0"),
+           ({"w_c": -1e-9}, "--env.w-c must be >= 0"),
+           ({"tyre_model": "Linear"}, "--env.tyre-model")]
 
 
 @pytest.mark.parametrize("kw", ACCEPTED)
