@@ -286,7 +286,8 @@ def test_single_scans_take_steps_clusters_and_intensities(still):
     assert s.ask(b"GD0000108001") == [b"GD0000108001\n10Q\n\n"]  # laser off: refused
     s.ask(b"BM")
     full = hokuyo.parse_scan(hokuyo.parse_reply(s.ask(b"GD0000108001")[0])).ranges_mm
-    assert full.shape == (1081,) and 500 < full.min() and full.max() < 2500
+    wall_mm = 1000 * envs.EnvConfig().wall_radius  # the car starts mid-way to the wall
+    assert full.shape == (1081,) and 0.4 * wall_mm < full.min() and full.max() < 2 * wall_mm
     (part,) = s.ask(b"GD0100020001;tag")
     reply = hokuyo.parse_reply(part)
     assert reply.echo == b"GD0100020001;tag" and reply.status == b"00"
