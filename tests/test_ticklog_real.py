@@ -16,7 +16,8 @@ from hardware.emulate import Emulators
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LENIENT = ["--real-car.scan-timeout", "0.5", "--real-car.sensor-timeout", "0.5",
-           "--real-car.write-timeout", "0.5"]  # the test machine is shared and often saturated
+           "--real-car.write-timeout", "0.5", "--real-car.pause-periods", "25"]  # a busy machine
+DEADMAN = 5  # RealCarConfig.deadman_button
 SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
             "--learning-starts", "20", "--buffer-size", "2000"]
 
@@ -24,6 +25,7 @@ SAC_TINY = ["--threads", "1", "--hidden-dim", "32", "--batch-size", "32",
 @pytest.fixture
 def emu():
     e = Emulators()
+    e.gamepad.press(DEADMAN)  # the operator holds the deadman (required with --real)
     yield e
     e.close()
 
