@@ -208,6 +208,7 @@ def summarise(cells: list[dict]) -> list[dict]:
         resets = np.array([r["reset_steps"] for r in rec])
         rows.append({
             "setting": setting, "radius": radius, "tyre": tyre,
+            "driver": group[0].get("driver", "mppi"),
             "seeds": [s["seed"] for s in per_seed], "episodes": len(rec),
             "per_seed": per_seed,
             "collision_share": float(np.mean([r["collision"] for r in rec])),
@@ -253,7 +254,8 @@ def table(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         shares = "/".join(f"{s['collision_share']:.0%}" for s in r["per_seed"])
-        verdict = "meets it" if not criterion(r) else "no: " + "; ".join(criterion(r)[:3])
+        verdict = ("- (random driver)" if r["driver"] != "mppi" else "meets it"
+                   if not criterion(r) else "no: " + "; ".join(criterion(r)[:3]))
         lines.append(
             f"| {r['setting']} | {r['radius']:.2f} | {r['tyre']} | {len(r['seeds'])} x "
             f"{r['episodes'] // max(len(r['seeds']), 1)} | {r['collision_share']:.0%} ({shares}) "
