@@ -563,15 +563,13 @@ def baseline_planner(env_cfg, temperature: float = 0.1, num_samples: int = 1024,
                            collision_margin=env_cfg.collision_margin, **overrides), seed=seed)
 
 
-def drive_episode(env, planner: MPPI) -> dict:
-    """One episode of the baseline: ``planner`` drives from the env's current reading until the
-    episode ends. Returns its return, length, mean speed, whether it ended in a collision and
-    the last step's info."""
+def drive_episode(env, policy) -> dict:
+    """One episode driven by ``policy(reading) -> command`` (the baseline: an MPPI, which solves
+    on the reading) from the env's current reading until the episode ends. Returns its return,
+    length, mean speed, whether it ended in a collision and the last step's info."""
     ep_return, ep_len, speed_sum = 0.0, 0, 0.0
     while True:
-        r = env.unwrapped.reading
-        obs, reward, terminated, truncated, info = env.step(planner.solve(r.scan, r.speed,
-                                                                          r.steering))
+        obs, reward, terminated, truncated, info = env.step(policy(env.unwrapped.reading))
         ep_return += reward
         ep_len += 1
         speed_sum += info["speed"]

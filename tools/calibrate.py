@@ -103,21 +103,18 @@ def cell_name(setting: str, radius: float, tyre: str, seed: int) -> str:
     return f"{setting}__R{radius:.2f}__{tyre}__s{seed}"
 
 
-def random_episode(env, rng, hold: int = 10) -> dict:
-    """One episode of uniform random commands, each held for ``hold`` steps (the same measures
-    as mppi.drive_episode)."""
+def random_commands(env, rng, hold: int = 10):
+    """A policy of uniform random commands, each held for ``hold`` steps (for
+    mppi.drive_episode)."""
     low, high = env.unwrapped.cmd_low, env.unwrapped.cmd_high
-    ep_return, ep_len, speed_sum = 0.0, 0, 0.0
-    while True:
-        if ep_len % hold == 0:
-            action = rng.uniform(low, high)
-        _, reward, terminated, truncated, info = env.step(action)
-        ep_return += reward
-        ep_len += 1
-        speed_sum += info["speed"]
-        if terminated or truncated:
-            return {"return": ep_return, "length": ep_len, "mean_speed": speed_sum / ep_len,
-                    "collision": bool(terminated), "info": info}
+    state = {"step": 0, "action": None}
+
+    def policy(reading):
+        if state["step"] % hold == 0:
+            state["action"] = rng.uniform(low, high)
+        state["step"] += 1
+        return state["action"]
+    return policy
 
 
 def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
@@ -135,8 +132,8 @@ def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
     env.reset(seed=seed)
     records, t0, driven = [], time.time(), 0
     for _ in range(episodes):
-        ep = (mppi.drive_episode(env, planner) if driver == "mppi"
-              else random_episode(env, rng))
+        # random commands start a new hold with each episode
+        ep = mppi.drive_episode(env, planner if driver == "mppi" else random_commands(env, rng))
         _, info = env.reset()  # reset-free: the base policy drives to a restartable state
         driven += ep["length"] + info["reset_steps"]
         records.append({"return": round(ep["return"], 3), "length": ep["length"],
