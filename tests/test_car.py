@@ -446,7 +446,9 @@ FROZEN = textwrap.dedent("""
 @pytest.mark.parametrize("where", ["between", "before_write", "in_write", "waiting",
                                    "external"])
 def test_a_frozen_process_does_not_drive_on(where, tmp_path):
-    emu = Emulators()
+    # the old 1.5 m arena: driving on during the freeze, the car reaches the wall and stops there,
+    # so a reading from after the freeze tells itself apart from the queued ones by its speed
+    emu = Emulators(envs.EnvConfig(wall_radius=1.5))
     emu.gamepad.press(DEADMAN)
     try:
         script = tmp_path / "frozen.py"
