@@ -161,11 +161,15 @@ def test_model_rollout_against_hand_computed_values():
     act[:, 1, :] = 0.4
     *_, tan_d = p.predict(act, 1.0, 0.0, dt)
     assert math.atan(tan_d[0, 0]) == pytest.approx(0.032, rel=1e-4)
-    # the yaw rate is the kinematic model's own, v tan(delta) / L, also at full lock (the
-    # friction limit in reset mode was measured to help nothing on the 3 m arena, and removed)
-    act[:, 0, :], act[:, 1, :] = 2.0, 0.4189
-    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.4189, dt)
-    assert yaw[-1, 0] == pytest.approx(2.0 * math.tan(0.4189) / L * dt * T, rel=1e-4)
+    # with a friction limit the yaw rate is at most lateral_accel / |v|: 2.45 / 2 rad/s here,
+    # where the kinematic model alone turns at 2 tan(0.1) / L = 0.61 rad/s (unchanged) or, at
+    # full lock, 2 tan(0.4189) / L = 2.69 rad/s (limited)
+    act[:, 0, :], act[:, 1, :] = 2.0, 0.1
+    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.1, dt, lateral_accel=2.45)
+    assert yaw[-1, 0] == pytest.approx(2.0 * math.tan(0.1) / L * dt * T, rel=1e-4)
+    act[:, 1, :] = 0.4189
+    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.4189, dt, lateral_accel=2.45)
+    assert yaw[-1, 0] == pytest.approx(2.45 / 2.0 * dt * T, rel=1e-4)
     # in open space the reward is Eq. (2) alone: sum of w_v v
     p.costmap.build(np.full(1081, np.nan))
     act[:, 0, :], act[:, 1, :] = 2.0, 0.0
@@ -283,10 +287,45 @@ def test_base_policy_interface_takes_a_reading():
     assert isinstance(env.unwrapped.base_policy, mppi.MPPI)
 
 
+# A state the gap runs parked in for good on the old 1.5 m arena (python mppi.py --seed 2 with the gap flags of
+# tools/sweep.py: the reset after episode 37 and the 163 after it hit the 1000-step cap): at
+# rest, beside the wall and 6 degrees into it, the front right corner touching, the planner's
+# warm start standing still at full left lock. With 0.05 s reset-mode steps no sampled plan
+# leaves the collision within the horizon, so the standing-still plan won every solve (see
+# MPPIConfig.reset_dt_far).
+# (x, y, steering, speed, yaw, yaw rate, slip) of envs.sim.SimCar; a car stopped by a contact
+# holds the kinematic slip angle of its steering.
+PARKED_BESIDE_THE_WALL = (0.36645397951014247, 1.2376475004231469, 0.4189, 0.0,
+                          math.remainder(90.71414645700267, 2 * math.pi), 0.0,
+                          math.atan(math.tan(0.4189) * 0.17145 / 0.3302))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reset_policy_leaves_a_parked_wall_contact_under_the_gap_delays(seed):
+    cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
+                         max_reset_steps=200, wall_radius=1.5)  # the state is from that arena
+    env = envs.make(cfg)
+    env.reset(seed=seed)
+    car, base = env.unwrapped.car, env.unwrapped.base_policy
+    car.state = PARKED_BESIDE_THE_WALL
+    steer = car.state[2]
+    car.steer_buffer.extend([steer] * 2)
+    car.cmd_queue = type(car.cmd_queue)([(0.0, steer)] * cfg.action_delay)
+    car.readings.extend([car._sense(0.0, 0.0)] * len(car.readings))  # at rest: late = now
+    base.mean = np.tile([0.0, steer], (base.cfg.horizon, 1))  # the parked warm start
+    assert env.unwrapped.indicator(car.readings[0].scan)  # in collision
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a reset timeout would warn
+        _, info = env.reset()
+    assert not info["reset_timeout"] and not info["collision"]
+    assert info["reset_steps"] < 200  # 4 s (about 65 steps)
+
+
 def test_reset_policy_leaves_the_wall_with_saturating_tyres_and_the_gap_delays():
-    """With tyres that saturate the car cannot turn as tight as the kinematic model believes;
-    the reset policy still gets it off the wall, head-on and at an angle, under the gap
-    delays and noise."""
+    """With tyres that saturate, the car cannot turn tighter at speed: a reset policy that
+    plans full-speed turns (the kinematic model alone) slid along the wall inside the margin
+    until the cap, in 173 of 177 resets measured; the reset-mode friction limit
+    (MPPIConfig.reset_lateral_accel) plans turns the car can make."""
     cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
                          tyre_model="saturating", max_reset_steps=1000)
     env = envs.make(cfg)
