@@ -129,7 +129,7 @@ def test_errors_name_the_flag_the_user_typed(tmp_path):
         ("sac.py", ["--env.wall-radius", "0.3"], "error: --env.wall-radius must be >= 0.6 m"),
         ("ppo.py", ["--env.speed-min", "5"], "error: --env.speed-min (5.0) must be below --env.speed-max"),
         ("tdmpc2.py", ["--env.tyre-model", "magic"], "error: --env.tyre-model must be 'linear'"),
-        ("mppi.py", ["--env.inner-radius", "1.2"], "inside --env.wall-radius (1.5)"),
+        ("mppi.py", ["--env.inner-radius", "2.5"], "inside --env.wall-radius (3.0)"),
         ("mppi.py", ["--temperature", "0"], "error: --temperature must be > 0, got 0.0"),
         ("mppi.py", ["--num-samples", "0"], "error: --num-samples must be >= 1, got 0"),
         ("ppo.py", ["--video-every", "0"], "error: --video-every must be >= 1, got 0"),
