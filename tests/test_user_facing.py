@@ -307,7 +307,9 @@ def test_tdmpc2_shows_progress_through_its_warm_up_burst(tmp_path):
 def test_driven_sps_adds_the_reset_driving_to_the_episode_steps(tmp_path):
     """charts/SPS counts episode steps, charts/driven_SPS also the reset policy's steps, over the
     same wall time: their ratio at episode end s is (s + resets before s) / s."""
-    rc, out, err = run("ppo.py", tmp_path, "--total-episodes", "6", *TINY["ppo.py"])
+    # the small arena: short episodes reach the wall there, so resets drive
+    rc, out, err = run("ppo.py", tmp_path, "--total-episodes", "6", *TINY["ppo.py"],
+                       "--env.wall-radius", "1.5")
     assert rc == 0, err[-2000:]
     (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
     sps = dict(scalars(run_dir, "charts/SPS"))
