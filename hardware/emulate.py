@@ -43,6 +43,15 @@ PERIOD = 0.02                            # s, physics step (one SimCar.step)
 DMIN, DMAX = 20, 60000                   # mm
 
 
+def close_pty(*fds: int) -> None:
+    """Close both ends of an emulated device's pty (already closed: nothing to do)."""
+    for fd in fds:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+
 class EmulatedCar:
     """The simulated car in real time, with the motor controller's command state."""
 
@@ -144,11 +153,7 @@ class VescEmulator:
         self.unplugged = True
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for fd in (self.master, self.slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        close_pty(self.master, self.slave)
 
     close = unplug
 
@@ -542,11 +547,7 @@ class EmulatedGamepad:
             if self.unplugged:
                 return
             self.unplugged = True
-            for fd in (self.master, self.slave):
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
+            close_pty(self.master, self.slave)
 
     close = unplug
 
