@@ -17,6 +17,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -255,16 +256,22 @@ class CostMap:
         j = (r * SCAN_SIN - self.origin) * self.inv_res
         lo, hi = self.pad, self.n - self.pad
         ok = (i >= lo) & (i < hi) & (j >= lo) & (j < hi)
+        level, mask = self.level, self.mask
+        if not ok.any():  # nothing within the extent: the convolution is zero (no FFT needed)
+            level.fill(0.0)
+            return self._unknown(level, mask)
         self.occ.fill(0.0)
         self.occ.reshape(-1)[i[ok].astype(np.int64) * self.n + j[ok].astype(np.int64)] = 1.0
         spectrum = np.fft.rfft2(self.occ, out=self.spectrum)
         spectrum *= self.kernel_f
         conv = np.fft.irfft2(self.spectrum, s=(self.n, self.n), out=self.conv).reshape(-1)
-        level, mask = self.level, self.mask
         np.minimum(conv, 0.999, out=level)
         np.copyto(level, 0.0, where=level < 1e-4)  # FFT round-off far from any return
         np.greater(conv, 0.5 * self.LETHAL, out=mask)
         np.copyto(level, 1.0, where=mask)
+        return self._unknown(level, mask)
+
+    def _unknown(self, level: np.ndarray, mask: np.ndarray) -> "CostMap":
         np.take(self.ranges, self.cell_beam, out=self.behind)
         np.greater(self.cell_range, self.behind, out=mask)  # behind a return: unknown
         np.copyto(level, 1.0, where=mask)
@@ -314,6 +321,20 @@ class CostMap:
         return b
 
 
+class Rollout(NamedTuple):
+    """Predicted states of MPPI.predict, each (T, K): after each step."""
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    v: np.ndarray
+    cos_yaw: np.ndarray
+    sin_yaw: np.ndarray
+    cos_heading: np.ndarray
+    """heading of the step: the yaw before it plus the slip angle beta"""
+    sin_heading: np.ndarray
+    tan_delta: np.ndarray
+
+
 class MPPI:
     """Sampling-based MPC (Eq. 4) over the kinematic bicycle model. ``solve`` returns the first
     action [speed, steering] of the updated mean sequence and keeps the rest as the warm start.
@@ -359,19 +380,21 @@ class MPPI:
             f32 = np.float32
             b = self.by_shape[(T, K)] = SimpleNamespace(
                 uniform=np.empty((2, T, K), f32), actions=np.empty((T, 2, K), f32),
+                state=np.empty((T, 2, K), f32),
                 step=np.empty((T, 2, K), f32), weighted=np.empty((T, 2, K), f32),
                 hit=np.empty((T, K), bool),
                 toward=np.empty((T, K), bool),
                 **{name: np.empty((T, K), f32) for name in (
-                    "v", "delta", "tan", "turn", "yaw", "heading", "cos", "sin", "r", "tmp")})
+                    "tan", "turn", "yaw", "cos", "sin", "cos_b", "sin_b", "cos_h",
+                    "sin_h", "r", "tmp")})
         return b
 
     def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float,
                 lateral_accel: float = 0.0):
-        """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns
-        (x, y, yaw, v, heading, tan(delta)), each (T, K), the CG in the LiDAR frame after
-        each step; heading = yaw before the step + slip angle beta. The arrays are the
-        planner's scratch: valid until the next call."""
+        """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns a
+        Rollout of (T, K) arrays: the CG in the LiDAR frame after each step, its yaw and speed,
+        and the heading of the step (yaw before the step + slip angle beta) as cos and sin.
+        The arrays are the planner's scratch: valid until the next call."""
         c = self.cfg
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
@@ -380,25 +403,28 @@ class MPPI:
         # the F1TENTH low-level gains (accelerate, brake, reverse, brake while reversing)
         gains = np.array([10 * c.a_max / 20.0, 10 * c.a_max / 5.0,
                           2 * c.a_max / 20.0, 2 * c.a_max / 5.0], dtype=f32) * f32(dt)
-        dsv, dv_max = f32(c.sv_max * dt), f32(c.a_max * dt)
-        vs, deltas = b.v, b.delta
-        v_prev, d_prev = np.full(K, speed, dtype=f32), np.full(K, steering, dtype=f32)
+        # speed and steering step together as rows of one (2, K) array per step
+        bound = np.array([[c.a_max * dt], [c.sv_max * dt]], dtype=f32)  # per step: dv, ddelta
+        low = -bound
+        state = b.state
+        prev = np.empty((2, K), f32)
+        prev[0], prev[1] = speed, steering
         for t in range(T):
-            v, d = vs[t], deltas[t]
-            np.subtract(cmd[t, 1], d_prev, out=d)
-            np.minimum(d, dsv, out=d)
-            np.maximum(d, -dsv, out=d)
-            d += d_prev
-            np.subtract(cmd[t, 0], v_prev, out=v)  # speed error
-            v *= gains[((v_prev <= 0) << 1) | (v <= 0)]
-            np.minimum(v, dv_max, out=v)
-            np.maximum(v, -dv_max, out=v)
-            v += v_prev
-            v_prev, d_prev = v, d
+            s = state[t]
+            np.subtract(cmd[t], prev, out=s)  # the errors
+            s[0] *= gains[((prev[0] <= 0) << 1) | (s[0] <= 0)]
+            np.minimum(s, bound, out=s)
+            np.maximum(s, low, out=s)
+            s += prev
+            prev = s
+        vs, deltas = state[:, 0], state[:, 1]
         # kinematic bicycle at the CG: rates in one go over the horizon, then the running sums
         # row by row (numpy's cumsum along the leading axis is ten times slower, and a matrix
-        # product with a triangle of ones wakes BLAS threads: slower, and jittery)
-        tan_d = np.tan(deltas, out=b.tan)
+        # product with a triangle of ones wakes BLAS threads: slower, and jittery).
+        # tan and arctan cost four times a sin or cos in numpy's float32: tan(delta) is sin /
+        # cos, and the slip angle's cos and sin come from tan(beta) by a square root
+        tan_d = np.sin(deltas, out=b.tan)
+        tan_d /= np.cos(deltas, out=b.tmp)
         turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
         turn *= f32(dt / c.wheelbase)
         if lateral_accel > 0:  # friction limit: |yaw rate| <= lateral_accel / |v|
@@ -412,21 +438,31 @@ class MPPI:
         yaws[:] = turn
         for t in range(1, T):
             yaws[t] += yaws[t - 1]
-        heading = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.heading)
-        np.arctan(heading, out=heading)
-        heading += yaws
-        heading -= turn
+        cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
+        # heading = yaw before the step + beta, tan(beta) = lr / L tan(delta): by the angle
+        # sum, from the yaw's cos and sin one row earlier (row 0: yaw 0)
+        sin_b = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.sin_b)  # tan(beta) for now
+        cos_b = np.multiply(sin_b, sin_b, out=b.cos_b)
+        cos_b += f32(1.0)
+        np.sqrt(cos_b, out=cos_b)  # sqrt(1 + tan^2)
+        sin_b /= cos_b
+        np.divide(f32(1.0), cos_b, out=cos_b)
+        cos_h, sin_h = b.cos_h, b.sin_h
+        cos_h[0], sin_h[0] = cos_b[0], sin_b[0]
+        np.multiply(cos_y[:-1], cos_b[1:], out=cos_h[1:])
+        cos_h[1:] -= np.multiply(sin_y[:-1], sin_b[1:], out=b.tmp[1:])
+        np.multiply(sin_y[:-1], cos_b[1:], out=sin_h[1:])
+        sin_h[1:] += np.multiply(cos_y[:-1], sin_b[1:], out=b.tmp[1:])
         step = b.step
-        np.cos(heading, out=step[:, 0])
-        np.sin(heading, out=step[:, 1])
-        step *= vs[:, None]
+        np.multiply(cos_h, vs, out=step[:, 0])
+        np.multiply(sin_h, vs, out=step[:, 1])
         step *= f32(dt)
         xy = step  # the positions, summed in place
         for t in range(1, T):
             xy[t] += xy[t - 1]
         xs, ys = xy[:, 0], xy[:, 1]
         xs -= f32(c.lidar_x)
-        return xs, ys, yaws, vs, heading, tan_d
+        return Rollout(xs, ys, yaws, vs, cos_y, sin_y, cos_h, sin_h, tan_d)
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
                        dt: float | None = None, reset_mode: bool = False,
@@ -446,10 +482,10 @@ class MPPI:
         dt = c.dt if dt is None else dt
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
-        xs, ys, yaws, vs, heading, tan_d = self.predict(
-            actions, speed, steering, dt, c.reset_lateral_accel if reset_mode else 0.0)
+        roll = self.predict(actions, speed, steering, dt,
+                            c.reset_lateral_accel if reset_mode else 0.0)
+        xs, ys, vs, cos_y, sin_y = roll.x, roll.y, roll.v, roll.cos_yaw, roll.sin_yaw
         # the footprint circles of every predicted state, looked up in one go
-        cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
         level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
         hit = np.greater_equal(level, 1.0, out=b.hit)
         if hit.any():  # (most solves in open space have no hit at all)
@@ -487,8 +523,8 @@ class MPPI:
         reach = vs[-1] * f32(c.lookahead)
         if reset_mode and c.reset_face > 0:  # recovering: end the plan facing open space
             reach = np.maximum(reach, f32(c.reset_face))
-        h = heading[-1]
-        tx, ty = xs[-1] + reach * np.cos(h), ys[-1] + reach * np.sin(h)
+        tx = xs[-1] + reach * roll.cos_heading[-1]
+        ty = ys[-1] + reach * roll.sin_heading[-1]
         term = self.costmap.footprint(tx, ty, cos_y[-1], sin_y[-1])
         term[hit[-1]] = 1.0
         r[-1] -= f32(c.w_terminal) * term
@@ -511,7 +547,8 @@ class MPPI:
         K, T, f32 = c.num_samples, c.horizon, np.float32
         b = self._scratch(T, K)
         u = self.rng.random((2, T, K), dtype=f32, out=b.uniform)
-        rad = np.log1p(np.negative(u[0], out=u[0]), out=u[0])  # ln(1 - u), u in [0, 1)
+        rad = np.subtract(f32(1.0), u[0], out=u[0])  # 1 - u in (0, 1], exact in float32
+        np.log(rad, out=rad)  # (log1p is seven times slower in float32)
         rad *= f32(-2.0)
         np.sqrt(rad, out=rad)
         u[1] *= f32(2 * math.pi)

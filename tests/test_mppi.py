@@ -146,29 +146,37 @@ def test_model_rollout_against_hand_computed_values():
     act = np.zeros((T, 2, 2), np.float32)
     act[:, 0, :] = 2.0                        # hold 2 m/s
     act[:, 1, 1] = 0.1                        # sample 1 holds 0.1 rad
-    x, y, yaw, v, heading, _ = p.predict(act, 2.0, 0.1, dt)
+    roll = p.predict(act, 2.0, 0.1, dt)
+    x, yaw, v = roll.x, roll.yaw, roll.v
     assert v == pytest.approx(np.full((T, 2), 2.0))
     assert x[-1, 0] == pytest.approx(-0.10 + 2.0 * T * dt, abs=1e-3)  # sample 0 straightens
     rate = 2.0 * math.tan(0.1) / L                                  # sample 1: yaw' = v tan/L
     assert yaw[:, 1] == pytest.approx(rate * dt * np.arange(1, T + 1), rel=1e-4)
     beta = math.atan(0.17145 / L * math.tan(0.1))
-    assert heading[0, 1] == pytest.approx(beta, rel=1e-4)
+    # the heading of a step: the yaw before it plus beta (as cos and sin)
+    heading = np.arctan2(roll.sin_heading[:, 1], roll.cos_heading[:, 1])
+    assert heading == pytest.approx(beta + rate * dt * np.arange(T), rel=1e-4)
+    assert roll.cos_yaw[:, 1] == pytest.approx(np.cos(yaw[:, 1]), abs=1e-6)
+    assert roll.sin_yaw[:, 1] == pytest.approx(np.sin(yaw[:, 1]), abs=1e-6)
+    # the position: the sum of v dt along each step's heading (the CG starts at -lidar_x)
+    assert roll.y[:, 1] == pytest.approx(np.cumsum(2.0 * dt * np.sin(beta + rate * dt * np.arange(T))),
+                                         rel=1e-4)
     # speed follows the command with the low-level gain, bounded by a_max
     act[:, 0, :] = 3.0
-    _, _, _, v, _, _ = p.predict(act, 0.5, 0.0, dt)
+    v = p.predict(act, 0.5, 0.0, dt).v
     assert v[0, 0] == pytest.approx(0.5 + min(4.755 * 2.5, 9.51) * dt, rel=1e-5)
     # steering slews at sv_max: 0.032 rad per 10 ms step
     act[:, 1, :] = 0.4
-    *_, tan_d = p.predict(act, 1.0, 0.0, dt)
+    tan_d = p.predict(act, 1.0, 0.0, dt).tan_delta
     assert math.atan(tan_d[0, 0]) == pytest.approx(0.032, rel=1e-4)
     # with a friction limit the yaw rate is at most lateral_accel / |v|: 2.45 / 2 rad/s here,
     # where the kinematic model alone turns at 2 tan(0.1) / L = 0.61 rad/s (unchanged) or, at
     # full lock, 2 tan(0.4189) / L = 2.69 rad/s (limited)
     act[:, 0, :], act[:, 1, :] = 2.0, 0.1
-    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.1, dt, lateral_accel=2.45)
+    yaw = p.predict(act, 2.0, 0.1, dt, lateral_accel=2.45).yaw
     assert yaw[-1, 0] == pytest.approx(2.0 * math.tan(0.1) / L * dt * T, rel=1e-4)
     act[:, 1, :] = 0.4189
-    _, _, yaw, _, _, _ = p.predict(act, 2.0, 0.4189, dt, lateral_accel=2.45)
+    yaw = p.predict(act, 2.0, 0.4189, dt, lateral_accel=2.45).yaw
     assert yaw[-1, 0] == pytest.approx(2.45 / 2.0 * dt * T, rel=1e-4)
     # in open space the reward is Eq. (2) alone: sum of w_v v
     p.costmap.build(np.full(1081, np.nan))
