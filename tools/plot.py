@@ -3,11 +3,14 @@
     python tools/plot.py runs/sweep_sim runs/sweep_gap --out docs/figures
 
 Per sweep NAME (the folder's name): NAME_returns.png (Fig. 3: episode return against episode,
-mean and min-max over seeds, MPPI as a horizontal line), NAME_paths_METHOD.png (Fig. 1: driving
+mean and std over seeds, MPPI as a horizontal line), NAME_paths_METHOD.png (Fig. 1: driving
 paths at the start, middle and end of training, seed of the first run), NAME_eval_METHOD.png
 (Fig. 5: the paths of a --eval-checkpoint run against MPPI's, where the sweep has one) and
-NAME_table.md (mean return over the last 20 episodes); with two or more sweeps also
-gap_comparison.png (last-20 return per method, side by side).
+NAME_table.md (mean return over the last 20 episodes) and NAME_stats.md (per method the
+interquartile mean of the seeds' last-20 returns with a stratified-bootstrap 95% confidence
+interval, and the probability of improvement over the MPPI baseline with its interval, both by
+rliable, the statistics library of Agarwal et al., 2021, made for few-seed RL results); with
+two or more sweeps also gap_comparison.png (last-20 return per method, side by side).
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import glob
 import json
 import os
 import sys
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -102,6 +106,45 @@ def table(runs: list[Run], title: str) -> str:
     return "\n".join(rows) + "\n"
 
 
+def stats_table(runs: list[Run], title: str, reps: int = 10000, seed: int = 0) -> str:
+    """Per method: every seed's mean return over its last LAST episodes, their interquartile
+    mean (IQM) with a stratified-bootstrap 95% CI, and the probability of improvement over the
+    MPPI baseline (P(a seed of the method beats a seed of MPPI), Mann-Whitney) with its CI;
+    rliable computes both (one task: the bootstrap resamples seeds). Seeds are all listed,
+    none dropped; ``seed`` fixes the bootstrap's draws."""
+    from rliable import library as rly
+    from rliable import metrics
+    groups = by_method(runs)
+    scores = {m: np.array([[r.returns[-LAST:].mean()] for r in rs]) for m, rs in groups.items()}
+
+    def boot(data, func):
+        with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
+            warnings.simplefilter("ignore", FutureWarning)
+            return rly.get_interval_estimates(data, func, reps=reps,
+                                              random_state=np.random.RandomState(seed))
+
+    iqm, iqm_ci = boot(scores, lambda x: np.array([metrics.aggregate_iqm(x)]))
+    poi, poi_ci = {}, {}
+    if "mppi" in scores:
+        pairs = {m: [x, scores["mppi"]] for m, x in scores.items() if m != "mppi"}
+        if pairs:
+            poi, poi_ci = boot(pairs, lambda x, y: np.array(
+                [metrics.probability_of_improvement(x, y)]))
+    rows = [f"### {title}: interquartile mean and probability of improvement over MPPI", "",
+            f"Per seed: the mean return of its last {LAST} episodes. 95% CIs: stratified "
+            f"bootstrap over seeds ({reps} resamples, rliable).", "",
+            "| method | seeds | last-20 return per seed | IQM [95% CI] "
+            "| P(improvement over MPPI) [95% CI] |", "|---|---|---|---|---|"]
+    for m, rs in groups.items():
+        per_seed = ", ".join(f"{r.seed}: {x:.0f}" for r, x in zip(rs, scores[m][:, 0]))
+        lo, hi = iqm_ci[m][:, 0]
+        p = (f"{poi[m][0]:.2f} [{poi_ci[m][0, 0]:.2f}, {poi_ci[m][1, 0]:.2f}]"
+             if m in poi else "-")
+        rows.append(f"| {m} | {len(rs)} | {per_seed} | {iqm[m][0]:.1f} [{lo:.1f}, {hi:.1f}] "
+                    f"| {p} |")
+    return "\n".join(rows) + "\n"
+
+
 def save(fig, path: str) -> None:
     """Lay out, write (PNG, 110 dpi) and close a figure."""
     import matplotlib.pyplot as plt
@@ -124,13 +167,14 @@ def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> Non
             y = np.stack([np.convolve(row, k, mode="valid") for row in y])
         x = np.arange(1, y.shape[1] + 1) + (smooth - 1 if smooth > 1 and n >= smooth else 0)
         line, = ax.plot(x, y.mean(0), color=COLORS.get(m), label=f"{m} ({len(rs)} seeds)")
-        ax.fill_between(x, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
+        ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=line.get_color(),
+                        alpha=0.2)
     if "mppi" in groups:
         v = np.mean([r.returns.mean() for r in groups["mppi"]])
         ax.axhline(v, color="k", ls="--", label=f"MPPI baseline ({v:.0f})")
     ax.set_xlabel("episode")
     ax.set_ylabel(f"episode return ({smooth}-episode moving average)")
-    ax.set_title(f"{title}: return per episode, mean and min-max over seeds")
+    ax.set_title(f"{title}: return per episode, mean and std over seeds")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     save(fig, path)
@@ -232,11 +276,15 @@ def main(argv=None) -> int:
     p.add_argument("--partial", action="store_true",
                    help="include runs without done.json (unfinished)")
     p.add_argument("--smooth", type=int, default=5, help="moving-average window of Fig. 3")
+    p.add_argument("--bootstrap-reps", type=int, default=10000,
+                   help="bootstrap resamples of the confidence intervals (NAME_stats.md)")
     a = p.parse_args(argv)
     if a.wall_radius is None:
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         from envs.config import EnvConfig
         a.wall_radius = EnvConfig().wall_radius
+    if a.bootstrap_reps < 1 or a.smooth < 1:
+        sys.exit("error: --bootstrap-reps and --smooth must be >= 1")
     for s in a.sweeps:
         if not os.path.isdir(s):
             sys.exit(f"error: {s} is not a folder")
@@ -254,6 +302,10 @@ def main(argv=None) -> int:
         print(md)
         with open(os.path.join(a.out, f"{name}_table.md"), "w") as f:
             f.write(md)
+        st = stats_table(runs, name, a.bootstrap_reps)
+        print(st)
+        with open(os.path.join(a.out, f"{name}_stats.md"), "w") as f:
+            f.write(st)
         plot_returns(runs, name, os.path.join(a.out, f"{name}_returns.png"), a.smooth)
         groups = by_method(runs)
         mppi = groups.get("mppi", [None])[0]
