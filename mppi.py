@@ -65,8 +65,8 @@ class MPPIConfig:
     lookahead: float = 0.2
     """s of straight travel at the last predicted speed for the terminal cost"""
     reset_dt: float = 0.05
-    """s per prediction step in reset mode (in collision now, or while the env's reset drives):
-    the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
+    """s per prediction step in reset mode (in collision now, or within reset_hold solves of
+    it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
     reset_dt_far: float = 0.1
     """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision
     (0 = never re-plan).
@@ -77,15 +77,22 @@ class MPPIConfig:
     runs). Only then, not for every reset-mode solve: with the longer step always, plans
     that start in contact pushed on through the wall and stalled resets on the emulated car
     (see the contact rule in rollout_reward)"""
+    reset_lateral_accel: float = 2.45
+    """m/s^2, the most lateral acceleration the reset-mode model allows (mu g on the paper's
+    floor, mu = 0.25): yaw rate at most this / |v|. With tyres that saturate, the car cannot
+    turn tighter at speed, and a reset policy that plans full-speed turns away from the wall
+    slides along it in the margin for good (0 = no limit)"""
     reset_face: float = 0.6
     """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
     ends facing open space instead of reversing blind into the wall behind (0 = off)"""
     contact_rule: bool = True
     """in reset mode, a rollout still in the contact it started in cannot move toward it
     (see rollout_reward)"""
+    reset_hold: int = 10
+    """solves that reset mode lasts after the last collision (hysteresis)"""
     reset_until_restartable: bool = True
     """reset mode also while the env's reset-free reset has not reached a restartable state
-    (``MPPI.recovering``, set by envs.mdp), not only in a contact: a car
+    (``MPPI.recovering``, set by envs.mdp), not only in and just after a contact: a car
     stopped nose to the wall, clear of it but closer than the restart distance, otherwise
     creeps to and fro in normal mode until the reset's cap"""
     collision_margin: float = 0.05
@@ -118,7 +125,7 @@ class MPPIConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
         for name in ("noise_speed", "noise_steer", "w_v", "w_c", "w_clear", "w_stuck", "clearance",
-                     "reset_face", "reset_dt_far",
+                     "reset_face", "reset_lateral_accel", "reset_dt_far",
                      "w_terminal", "lookahead",
                      "collision_margin"):
             v = getattr(self, name)
@@ -357,6 +364,7 @@ class MPPI:
 
     def reset(self) -> None:
         self.mean = np.zeros((self.cfg.horizon, 2))
+        self.since_collision = self.cfg.reset_hold  # solves since the last collision
         self.recovering = False  # set by the env while its reset-free reset drives
 
     def __call__(self, reading) -> np.ndarray:
@@ -381,7 +389,8 @@ class MPPI:
                     "sin_h", "r", "tmp")})
         return b
 
-    def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float):
+    def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float,
+                lateral_accel: float = 0.0):
         """Kinematic bicycle rollout of K action sequences given as (T, 2, K). Returns a
         Rollout of (T, K) arrays: the CG in the LiDAR frame after each step, its yaw and speed,
         and the heading of the step (yaw before the step + slip angle beta) as cos and sin.
@@ -418,6 +427,13 @@ class MPPI:
         tan_d /= np.cos(deltas, out=b.tmp)
         turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
         turn *= f32(dt / c.wheelbase)
+        if lateral_accel > 0:  # friction limit: |yaw rate| <= lateral_accel / |v|
+            limit = np.abs(vs, out=b.tmp)
+            np.maximum(limit, f32(0.1), out=limit)
+            np.divide(f32(lateral_accel * dt), limit, out=limit)
+            np.minimum(turn, limit, out=turn)
+            np.negative(limit, out=limit)
+            np.maximum(turn, limit, out=turn)
         yaws = b.yaw
         yaws[:] = turn
         for t in range(1, T):
@@ -466,7 +482,8 @@ class MPPI:
         dt = c.dt if dt is None else dt
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
-        roll = self.predict(actions, speed, steering, dt)
+        roll = self.predict(actions, speed, steering, dt,
+                            c.reset_lateral_accel if reset_mode else 0.0)
         xs, ys, vs, cos_y, sin_y = roll.x, roll.y, roll.v, roll.cos_yaw, roll.sin_yaw
         # the footprint circles of every predicted state, looked up in one go
         level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
@@ -522,7 +539,9 @@ class MPPI:
         inside = capsule_returns(scan, c.collision_margin, c.length, c.width, c.lidar_x)
         # in collision: where the wall is (see rollout_reward)
         contact = contact_side(inside) if c.contact_rule else 0
-        reset_mode = bool(inside.size) or (self.recovering and c.reset_until_restartable)
+        self.since_collision = 0 if inside.size else self.since_collision + 1
+        reset_mode = (self.since_collision < c.reset_hold
+                      or (self.recovering and c.reset_until_restartable))
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
         # laid out (T, 2, K) as the rollout wants them
         K, T, f32 = c.num_samples, c.horizon, np.float32

@@ -169,6 +169,15 @@ def test_model_rollout_against_hand_computed_values():
     act[:, 1, :] = 0.4
     tan_d = p.predict(act, 1.0, 0.0, dt).tan_delta
     assert math.atan(tan_d[0, 0]) == pytest.approx(0.032, rel=1e-4)
+    # with a friction limit the yaw rate is at most lateral_accel / |v|: 2.45 / 2 rad/s here,
+    # where the kinematic model alone turns at 2 tan(0.1) / L = 0.61 rad/s (unchanged) or, at
+    # full lock, 2 tan(0.4189) / L = 2.69 rad/s (limited)
+    act[:, 0, :], act[:, 1, :] = 2.0, 0.1
+    yaw = p.predict(act, 2.0, 0.1, dt, lateral_accel=2.45).yaw
+    assert yaw[-1, 0] == pytest.approx(2.0 * math.tan(0.1) / L * dt * T, rel=1e-4)
+    act[:, 1, :] = 0.4189
+    yaw = p.predict(act, 2.0, 0.4189, dt, lateral_accel=2.45).yaw
+    assert yaw[-1, 0] == pytest.approx(2.45 / 2.0 * dt * T, rel=1e-4)
     # in open space the reward is Eq. (2) alone: sum of w_v v
     p.costmap.build(np.full(1081, np.nan))
     act[:, 0, :], act[:, 1, :] = 2.0, 0.0
@@ -321,10 +330,10 @@ def test_reset_policy_leaves_a_parked_wall_contact_under_the_gap_delays(seed):
 
 
 def test_reset_policy_leaves_the_wall_with_saturating_tyres_and_the_gap_delays():
-    """With tyres that saturate, the car cannot turn tighter at speed: before the reset rules
-    of 2026-12-13 (reset_dt_far, the contact rule, and a friction limit on the model's yaw
-    rate that was removed on 2026-12-17, when it measured no help on the 3 m arena), the
-    reset slid along the wall inside the margin until the cap in 173 of 177 resets measured."""
+    """With tyres that saturate, the car cannot turn tighter at speed: a reset policy that
+    plans full-speed turns (the kinematic model alone) slid along the wall inside the margin
+    until the cap, in 173 of 177 resets measured; the reset-mode friction limit
+    (MPPIConfig.reset_lateral_accel) plans turns the car can make."""
     cfg = envs.EnvConfig(obs_delay=1, action_delay=1, lidar_noise=0.03, imu_noise=0.05,
                          tyre_model="saturating", max_reset_steps=1000)
     env = envs.make(cfg)
