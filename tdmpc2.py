@@ -525,7 +525,18 @@ class TDMPC2:
         """--bf16: the matrix work in bf16 (torch.autocast; a no-op context without it)."""
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.a.bf16)
 
-    # --- learning ---
+    # --- learning: the update rules (each a method a test can run on a hand-made batch) ---
+    def td_target(self, next_z, reward, terminated):
+        """The value loss's target (official _td_target): r + gamma (1 - terminated) times the
+        min of two random target Q heads at the policy prior's sampled action in the next
+        latent. A collision (terminated) ends the MDP: its target is r alone; a time-limit
+        truncation is stored as not terminated and bootstraps."""
+        m = self.model
+        with torch.no_grad():
+            next_a = m.pi(next_z)[0]
+            return reward + self.a.discount * (1 - terminated) * m.q(next_z, next_a, "min",
+                                                                      target=True)
+
     def world_model_loss(self, batch):
         """The world model's loss on a batch of sub-trajectories: obs (H+1, B, D), action
         (H, B, A), reward and terminated (H, B, 1). Returns (total, its parts, the latent
@@ -534,11 +545,9 @@ class TDMPC2:
         a, m = self.a, self.model
         obs, action, reward, terminated = batch
         H = a.horizon
-        with torch.no_grad():  # TD targets: r + gamma (1 - done) min of two target Qs
+        with torch.no_grad():  # TD targets from the encoded next observations
             next_z = m.encode(obs[1:])
-            next_a = m.pi(next_z)[0]
-            td_target = reward + a.discount * (1 - terminated) * m.q(next_z, next_a, "min",
-                                                                     target=True)
+            td_target = self.td_target(next_z, reward, terminated)
         m.train()
         # latent rollout from the first observation; consistency with the encoded next ones
         zs = [m.encode(obs[0])]

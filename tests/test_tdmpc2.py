@@ -205,6 +205,272 @@ def test_world_model_gradient_norm_and_clip_see_only_its_own_gradients():
     assert all(p.grad is None for p in agent.model.pi_head.parameters())
 
 
+# --- the update rules, one by one, on hand-made batches and stub models -----------------------
+# Each test replaces the world model's networks by small functions of known output (or sets the
+# Q heads to constants), so that the rule's arithmetic can be checked by hand: the TD target,
+# the head reduction of the Q ensemble, the world-model losses, the policy prior's loss and the
+# planner's scoring of trajectories with predicted terminations.
+def rule_agent(**kw):
+    torch.manual_seed(0)
+    return tdmpc2.TDMPC2(75, 2, small_args(**kw), torch.device("cpu"))
+
+
+def value_logits(v, bins):
+    """Logits whose two-hot decoding is v (..., 1) -> (..., bins)."""
+    return torch.log(tdmpc2.two_hot(v, bins).clamp_min(1e-30))
+
+
+def test_td_target_rule_terminal_is_its_reward_alone_others_bootstrap():
+    """r + gamma (1 - terminated) Q'_min(z', a'), a' the prior's *sampled* action, Q' the
+    target ensemble's min of two heads: a collision's target is its reward alone, a
+    truncation (stored as not terminated) bootstraps."""
+    agent = rule_agent(discount=0.9)
+    m = agent.model
+
+    def q(z, a, kind="all", target=False, detach=False):
+        assert (kind, target, detach) == ("min", True, False)
+        return a.sum(-1, keepdim=True)  # Q'(z', a') = a'_1 + a'_2
+
+    m.pi = lambda z: (z + 1.0, z - 5.0, torch.zeros(*z.shape[:-1], 1))  # (sample, mean, ent)
+    m.q = q
+    next_z = torch.tensor([[1.0, 2.0], [0.5, 0.5], [-1.0, 0.0]])  # a' = z' + 1: Q' = 5, 3, 1
+    reward = torch.tensor([[1.0], [-2.0], [0.5]])
+    terminated = torch.tensor([[0.0], [1.0], [0.0]])
+    target = agent.td_target(next_z, reward, terminated)
+    torch.testing.assert_close(target, torch.tensor([[1 + 0.9 * 5], [-2.0], [0.5 + 0.9 * 1]]))
+    assert not target.requires_grad
+
+
+def constant_q_heads(net, values, bins):
+    """Every head e of the ensemble `net` outputs the value values[e], whatever its input."""
+    with torch.no_grad():
+        net.weight[-1].zero_()
+        net.bias[-1].copy_(value_logits(torch.tensor(values)[:, None], bins)[:, None, :])
+
+
+@pytest.mark.parametrize("num_q", [2, 3, 5])
+def test_q_heads_rule_min_and_avg_of_two_random_heads_of_the_chosen_ensemble(num_q, monkeypatch):
+    agent = rule_agent(num_q=num_q, dropout=0.0)
+    m = agent.model
+    online, target = [1.0, 2.0, 3.0, 4.0, 5.0][:num_q], [8.0, 6.0, 2.0, 9.0, 4.0][:num_q]
+    constant_q_heads(m.qs, online, m.bins)
+    constant_q_heads(m.target_qs, target, m.bins)
+    z, a = torch.rand(2, 3, 16), torch.rand(2, 3, 2)  # (H, B, .): the lead shape is kept
+    # 'all': every head's logits, online or target
+    for net_values, tgt in ((online, False), (target, True)):
+        logits = m.q(z, a, "all", target=tgt)
+        assert logits.shape == (num_q, 2, 3, 101)
+        values = tdmpc2.two_hot_inv(logits, m.bins)[:, 0, 0, 0]
+        torch.testing.assert_close(values, torch.tensor(net_values), rtol=1e-4, atol=1e-4)
+    # 'min' / 'avg': two heads drawn by randperm (here forced to heads 1 and 0; with three or
+    # more heads a third, smaller one is left out)
+    perm = {2: [1, 0], 3: [1, 0, 2], 5: [3, 1, 2, 0, 4]}[num_q]
+
+    def fixed_perm(n, device=None):
+        assert n == num_q
+        return torch.tensor(perm)
+
+    monkeypatch.setattr(torch, "randperm", fixed_perm)
+    h0, h1 = perm[:2]
+    for values, tgt in ((online, False), (target, True)):
+        lo, mean = min(values[h0], values[h1]), (values[h0] + values[h1]) / 2
+        got_min, got_avg = m.q(z, a, "min", target=tgt), m.q(z, a, "avg", target=tgt)
+        assert got_min.shape == got_avg.shape == (2, 3, 1)
+        torch.testing.assert_close(got_min, torch.full((2, 3, 1), lo), rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(got_avg, torch.full((2, 3, 1), mean), rtol=1e-4, atol=1e-4)
+    monkeypatch.undo()
+    if num_q > 2:  # really random pairs: several different minima over repeated calls
+        seen = {round(m.q(z[0, :1], a[0, :1], "min", target=True).item(), 2) for _ in range(60)}
+        pair_mins = {min(x, y) for i, x in enumerate(target) for y in target[i + 1:]}
+        assert len(seen) >= 2 and seen <= pair_mins, seen
+
+
+def test_q_heads_rule_detach_keeps_the_gradient_of_the_action_only():
+    """The policy loss asks Q with detach=True: the action gets a gradient, the heads none."""
+    agent = rule_agent(dropout=0.0)
+    m = agent.model
+    for p in m.qs.parameters():
+        p.data.normal_()
+    z, a = torch.rand(4, 16), torch.rand(4, 2).requires_grad_()
+    m.q(z, a, "avg", detach=True).sum().backward()
+    assert a.grad.abs().sum() > 0 and all(p.grad is None for p in m.qs.parameters())
+    m.q(z, a, "avg").sum().backward()
+    assert all(p.grad is not None for p in m.qs.parameters())
+
+
+def stub_world_model(m):
+    """Networks of known output on a 2-d latent = the observation, 5 bins, 2 Q heads."""
+    m.encode = lambda obs: obs.clone()
+    m.next = lambda z, a: z + a
+    m.reward = lambda z, a: torch.cat([z, a, z[..., :1] * a[..., 1:]], -1)
+    m.termination = lambda z: z[..., :1] - z[..., 1:]
+    m.pi = lambda z: (torch.tanh(z), -torch.tanh(z), torch.zeros(*z.shape[:-1], 1))
+
+    def q(z, a, kind="all", target=False, detach=False):
+        if kind == "all" and not target and not detach:
+            base = torch.cat([a, z, a[..., :1] - z[..., 1:]], -1)
+            return torch.stack([base, 2 * base + 1])
+        assert (kind, target, detach) == ("min", True, False), (kind, target, detach)
+        return (z * a).sum(-1, keepdim=True)
+
+    m.q = q
+
+
+def test_world_model_loss_rule_by_hand_on_a_stub_model():
+    """Each part as the official code computes it, step by step and head by head: the latent
+    consistency (rho^t MSE to the encoded next observation), the reward's soft cross-entropy to
+    its two-hot, each Q head's soft cross-entropy to the TD target, the termination BCE of the
+    latent reached; their weighted sum with (non-default, all different) coefficients."""
+    H, B = 2, 3
+    coefs = dict(consistency_coef=3.0, reward_coef=0.5, value_coef=0.25, termination_coef=2.0)
+    agent = rule_agent(horizon=H, num_bins=5, vmin=-2.0, vmax=2.0, rho=0.5, discount=0.9, **coefs)
+    m = agent.model
+    stub_world_model(m)
+    g = torch.Generator().manual_seed(3)
+    obs, act = torch.randn(H + 1, B, 2, generator=g), torch.randn(H, B, 2, generator=g) * 0.5
+    reward = torch.randn(H, B, 1, generator=g) * 1.5
+    terminated = torch.tensor([[[0.0], [0.0], [1.0]], [[0.0], [1.0], [0.0]]])
+    total, parts, zs = agent.world_model_loss((obs, act, reward, terminated))
+
+    bins = m.bins
+
+    def ce(logits, target):  # soft cross-entropy to the two-hot of the target, per sample
+        return -(tdmpc2.two_hot(target, bins) * torch.log_softmax(logits, -1)).sum(-1)
+
+    next_z = obs[1:]
+    td = reward + 0.9 * (1 - terminated) * (next_z * torch.tanh(next_z)).sum(-1, keepdim=True)
+    z, rollout, consistency, rew_loss, val_loss = obs[0], [obs[0]], 0.0, 0.0, 0.0
+    for t in range(H):
+        r_logits, q_logits = m.reward(z, act[t]), m.q(z, act[t])
+        rew_loss += 0.5**t * ce(r_logits, reward[t]).mean()
+        for e in range(2):
+            val_loss += 0.5**t * ce(q_logits[e], td[t]).mean()
+        z = z + act[t]
+        rollout.append(z)
+        consistency += 0.5**t * ((z - next_z[t]) ** 2).mean()
+    p = torch.sigmoid(torch.stack(rollout[1:])[..., :1] - torch.stack(rollout[1:])[..., 1:])
+    term_loss = -(terminated * p.log() + (1 - terminated) * (1 - p).log()).mean()
+    want = {"consistency_loss": consistency / H, "reward_loss": rew_loss / H,
+            "value_loss": val_loss / (H * 2), "termination_loss": term_loss}
+    assert set(parts) == set(want)
+    for k, v in want.items():
+        assert v.item() > 1e-3, k  # every part matters in the checks below
+        torch.testing.assert_close(parts[k], v, msg=k)
+    torch.testing.assert_close(total, 3.0 * want["consistency_loss"] + 0.5 * want["reward_loss"]
+                               + 0.25 * want["value_loss"] + 2.0 * term_loss)
+    torch.testing.assert_close(zs, torch.stack(rollout))
+    assert m.training  # the rollout ran in training mode (dropout of the Q heads)
+
+
+def stub_policy_q(m, q_of):
+    def q(z, a, kind="all", target=False, detach=False):
+        assert (kind, target, detach) == ("avg", False, True), (kind, target, detach)
+        return q_of(z, a)
+
+    m.q = q
+
+
+def test_policy_loss_rule_by_hand():
+    """-(entropy_coef * scaled entropy + Q / S) averaged over the batch, weighted by rho^t and
+    averaged over the H + 1 latents; Q is the mean of two heads with the heads held fixed, and
+    S, the running scale, is updated first from the Q of the first latent (tau 0.5 here)."""
+    agent = rule_agent(horizon=2, rho=0.5, entropy_coef=0.5, tau=0.5)
+    m = agent.model
+    stub_policy_q(m, lambda z, a: a.sum(-1, keepdim=True) + z[..., :1])
+    g = torch.Generator().manual_seed(1)
+    zs = torch.randn(3, 8, 16, generator=g) * torch.tensor([4.0, 1.0, 2.0])[:, None, None]
+    torch.manual_seed(5)
+    action, _, entropy = m.pi(zs)  # the same draws as policy_loss's below
+    q = action.sum(-1, keepdim=True) + zs[..., :1]
+    lo, hi = torch.quantile(q[0].flatten(), torch.tensor([0.05, 0.95]))
+    assert hi - lo > 2  # the Q range of the first latent, not 1, sets the scale
+    scale = 0.5 * 1.0 + 0.5 * (hi - lo)
+    per_t = -(0.5 * entropy + q / scale).mean((1, 2))
+    want = (per_t * torch.tensor([1.0, 0.5, 0.25])).mean()
+    torch.manual_seed(5)
+    loss, ent = agent.policy_loss(zs)
+    torch.testing.assert_close(agent.scale.value, scale, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ent, entropy)
+    torch.testing.assert_close(loss, want, rtol=1e-5, atol=1e-6)
+
+
+def test_policy_loss_rule_one_step_raises_q():
+    """One step of the prior's optimiser on a fixed batch of latents moves its actions towards
+    the maximum of a known Q (entropy bonus off); the Q heads are not in the graph."""
+    agent = rule_agent(entropy_coef=0.0, lr=1e-2)
+    m = agent.model
+    best = torch.tensor([0.5, -0.3])
+    stub_policy_q(m, lambda z, a: -((a - best) ** 2).sum(-1, keepdim=True))
+    zs = torch.rand(4, 16, 16, generator=torch.Generator().manual_seed(2))
+
+    def q_of_mean():
+        with torch.no_grad():
+            return -((m.pi(zs)[1] - best) ** 2).sum(-1).mean().item()
+
+    before = q_of_mean()
+    loss, _ = agent.policy_loss(zs)
+    loss.backward()
+    agent.pi_optim.step()
+    assert q_of_mean() > before + 1e-3, (before, q_of_mean())
+
+
+def test_policy_loss_rule_one_step_raises_the_entropy_when_q_is_flat():
+    agent = rule_agent(entropy_coef=1.0, lr=1e-2)
+    m = agent.model
+    stub_policy_q(m, lambda z, a: torch.zeros(*a.shape[:-1], 1))
+    zs = torch.rand(4, 16, 16, generator=torch.Generator().manual_seed(2))
+
+    def log_std():
+        with torch.no_grad():
+            return m.pi_head(zs)[..., 2:].mean().item()  # the raw log-std, before squashing
+
+    before = log_std()
+    loss, _ = agent.policy_loss(zs)
+    loss.backward()
+    agent.pi_optim.step()
+    assert log_std() > before + 1e-3
+
+
+def test_planner_scoring_rule_stops_at_a_predicted_termination():
+    """estimate_value: sum_t gamma^t r_t while no termination is predicted (p > 0.5, logit > 0,
+    at the latent reached), then gamma^H Q_avg(z_H, pi(z_H)) only if none was. The reward of
+    the step into a predicted termination counts; nothing after it does, even where later
+    latents look alive again."""
+    agent = rule_agent(horizon=3, discount=0.9)
+    m = agent.model
+    N = 5
+    # termination logits after steps 1, 2, 3 for each sample (p = 0.5 is not a termination)
+    logit = torch.tensor([[-5.0, 3.0, -5.0, 0.0, -5.0],
+                          [-5.0, -5.0, -5.0, 0.0, 2.0],
+                          [-5.0, -5.0, 0.5, 0.0, -5.0]])
+    # latent: (steps taken, sample index); the reward: the action's first component + the
+    # steps taken before it (so that it is read from the latent the action is taken in)
+    m.next = lambda z, a: z + torch.tensor([1.0, 0.0])
+    m.reward = lambda z, a: value_logits(a[..., :1] + z[..., :1], m.bins)
+    m.termination = lambda z: logit[z[:, 0].long() - 1, z[:, 1].long()][:, None]
+    m.pi = lambda z: (torch.full((len(z), 2), 0.5), torch.full((len(z), 2), -0.5),
+                      torch.zeros(len(z), 1))
+
+    def q(z, a, kind="all", target=False, detach=False):
+        assert (kind, target, detach) == ("avg", False, False)
+        assert torch.all(z[:, 0] == 3)  # the value of the last latent
+        return 10.0 + a[..., :1]  # the prior's sampled action: 10.5
+
+    m.q = q
+    z = torch.stack([torch.zeros(N), torch.arange(N, dtype=torch.float32)], 1)
+    actions = torch.rand(3, N, 2, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    r = actions[..., 0].double() + torch.arange(3.0, dtype=torch.float64)[:, None]
+    full = r[0] + 0.9 * r[1] + 0.81 * r[2]
+    want = torch.stack([full[0] + 0.729 * 10.5,  # never terminates: value added
+                        r[0, 1],  # terminates after step 1: only r_0
+                        full[2],  # after step 3: all rewards, no value
+                        full[3] + 0.729 * 10.5,  # p = 0.5 throughout: alive
+                        r[0, 4] + 0.9 * r[1, 4]])[:, None]  # after step 2
+    value = agent.estimate_value(z, actions)
+    assert value.shape == (N, 1)
+    torch.testing.assert_close(value.double(), want, rtol=1e-4, atol=1e-4)
+
+
 # --- --bf16 -------------------------------------------------------------------------------
 def fixed_batches(n, H=3, B=16, seed=0):
     g = torch.Generator().manual_seed(seed)

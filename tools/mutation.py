@@ -29,6 +29,10 @@ CODE = ["envs", "hardware", "mppi.py", "sac.py", "ppo.py", "tdmpc2.py"]
 SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperature or polyak "
             "or log_prob or scales or replay_buffer")
 PPO_UNIT = "hand or bootstrap or surrogate or better or action_mapping or gae"
+# the update rules' tests on stub models (rule), the official entropy term, the gradient norm
+TDMPC2_UNIT = "rule or entropy_term or gradient_norm"
+TDMPC2_RULES = [("TDMPC2", "td_target"), ("TDMPC2", "world_model_loss"), ("TDMPC2", "policy_loss"),
+                ("TDMPC2", "estimate_value"), ("WorldModel", "q")]
 
 # the codecs' fuzz tests of 500-2000 examples each: a minute per mutant of the decoder under
 # load; left out, they can only lower the score (their decisive cases are explicit tests)
@@ -57,6 +61,10 @@ TARGETS = {
     "ppo": ("ppo.py", ["tests/test_ppo.py", "-k", PPO_UNIT],
             [f"ppo.x_{f}__mutmut_*" for f in ("gae", "clipped_surrogate", "value_loss",
                                               "episode_bootstrap", "ppo_update")]),
+    # the TD target, the world-model losses, the policy prior's loss, the planner's scoring and
+    # the Q ensemble's head reduction (min / mean of two random heads)
+    "tdmpc2": ("tdmpc2.py", ["tests/test_tdmpc2.py", "-k", TDMPC2_UNIT],
+               [f"tdmpc2.xǁ{c}ǁ{f}__mutmut_*" for c, f in TDMPC2_RULES]),
 }
 
 
