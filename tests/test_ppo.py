@@ -292,3 +292,30 @@ def test_ppo_update_makes_the_better_action_more_likely():
     assert (after[0] - after[1]) - (logp[0] - logp[1]) > 1e-2
     with torch.no_grad():
         assert agent.actor_mean(torch.zeros(1, 3))[0, 0] > 0.01
+
+
+def test_ppo_update_and_bootstrap_build_their_tensors_on_the_given_device(monkeypatch):
+    """Every tensor ppo_update and episode_bootstrap make from numpy is made on the device they
+    are given (checked where it is made: the tests run on a CPU, where no device is the same
+    as the CPU, but --cuda is not)."""
+    made = []
+    as_tensor = torch.as_tensor
+
+    def recording(data, *a, **kw):
+        if sys._getframe(1).f_globals.get("__name__") == "ppo":
+            made.append(kw.get("device"))
+        return as_tensor(data, *a, **kw)
+
+    torch.manual_seed(0)
+    agent = constant_value_agent(1.0)
+    obs = np.random.default_rng(0).random((4, 3), np.float32)
+    rollout = [{"obs": obs, "actions": np.zeros((4, 2), np.float32),
+                "logprobs": np.zeros(4, np.float32), "values": np.ones(4, np.float32),
+                "rewards": np.ones(4, np.float32), "bootstrap": 0.0}]
+    device = torch.device("cpu")
+    monkeypatch.setattr(torch, "as_tensor", recording)
+    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters()), rollout,
+                   ppo.Args(minibatch_size=4, update_epochs=1), device)
+    assert made == [device] * 6  # obs, actions, log-probs, values, advantages, returns
+    ppo.episode_bootstrap(agent, obs[0], False, device)
+    assert made == [device] * 7

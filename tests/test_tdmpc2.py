@@ -267,7 +267,7 @@ def test_q_heads_rule_min_and_avg_of_two_random_heads_of_the_chosen_ensemble(num
     perm = {2: [1, 0], 3: [1, 0, 2], 5: [3, 1, 2, 0, 4]}[num_q]
 
     def fixed_perm(n, device=None):
-        assert n == num_q
+        assert n == num_q and device == z.device  # drawn where the heads are (CUDA)
         return torch.tensor(perm)
 
     monkeypatch.setattr(torch, "randperm", fixed_perm)
@@ -431,7 +431,7 @@ def test_policy_loss_rule_one_step_raises_the_entropy_when_q_is_flat():
     assert log_std() > before + 1e-3
 
 
-def test_planner_scoring_rule_stops_at_a_predicted_termination():
+def test_planner_scoring_rule_stops_at_a_predicted_termination(monkeypatch):
     """estimate_value: sum_t gamma^t r_t while no termination is predicted (p > 0.5, logit > 0,
     at the latent reached), then gamma^H Q_avg(z_H, pi(z_H)) only if none was. The reward of
     the step into a predicted termination counts; nothing after it does, even where later
@@ -466,6 +466,13 @@ def test_planner_scoring_rule_stops_at_a_predicted_termination():
                         full[2],  # after step 3: all rewards, no value
                         full[3] + 0.729 * 10.5,  # p = 0.5 throughout: alive
                         r[0, 4] + 0.9 * r[1, 4]])[:, None]  # after step 2
+    ones = torch.ones
+
+    def ones_beside_the_latents(*shape, device=None, **kw):
+        assert device == z.device  # the alive mask is made where the latents are (CUDA)
+        return ones(*shape, device=device, **kw)
+
+    monkeypatch.setattr(torch, "ones", ones_beside_the_latents)
     value = agent.estimate_value(z, actions)
     assert value.shape == (N, 1)
     torch.testing.assert_close(value.double(), want, rtol=1e-4, atol=1e-4)
