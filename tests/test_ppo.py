@@ -2,6 +2,7 @@
 pieces that can be checked exactly (GAE with bootstrapping, the action mapping)."""
 from __future__ import annotations
 
+import copy
 import glob
 import os
 import random
@@ -295,16 +296,18 @@ def test_ppo_update_makes_the_better_action_more_likely():
 
 
 def test_ppo_update_and_bootstrap_build_their_tensors_on_the_given_device(monkeypatch):
-    """Every tensor ppo_update and episode_bootstrap make from numpy is made on the device they
-    are given (checked where it is made: the tests run on a CPU, where no device is the same
-    as the CPU, but --cuda is not)."""
+    """Every tensor ppo_update and episode_bootstrap make from numpy is float32, like the
+    network (GAE computes in float64), and is made on the device they are given (checked where
+    it is made: the tests run on a CPU, where no device is the same as the CPU, but --cuda is
+    not)."""
     made = []
     as_tensor = torch.as_tensor
 
     def recording(data, *a, **kw):
+        out = as_tensor(data, *a, **kw)
         if sys._getframe(1).f_globals.get("__name__") == "ppo":
-            made.append(kw.get("device"))
-        return as_tensor(data, *a, **kw)
+            made.append((kw.get("device"), out.dtype))
+        return out
 
     torch.manual_seed(0)
     agent = constant_value_agent(1.0)
@@ -316,6 +319,100 @@ def test_ppo_update_and_bootstrap_build_their_tensors_on_the_given_device(monkey
     monkeypatch.setattr(torch, "as_tensor", recording)
     ppo.ppo_update(agent, torch.optim.Adam(agent.parameters()), rollout,
                    ppo.Args(minibatch_size=4, update_epochs=1), device)
-    assert made == [device] * 6  # obs, actions, log-probs, values, advantages, returns
+    # obs, actions, log-probs, values, advantages, returns
+    assert made == [(device, torch.float32)] * 6
     ppo.episode_bootstrap(agent, obs[0], False, device)
-    assert made == [device] * 7
+    assert made == [(device, torch.float32)] * 7
+
+
+def cleanrl_update_written_out(agent, optimizer, rollout, args):
+    """CleanRL's PPO update, step by step (the reference for ppo_update): epochs of shuffled
+    minibatches (rollout // minibatch_size of them), advantages normalised per minibatch of
+    more than one, the clipped surrogate - ent_coef entropy + vf_coef value loss, the gradient
+    clipped to max_grad_norm, an early stop once the approximate KL exceeds target_kl; the
+    statistics of the last minibatch."""
+    cat = lambda k: torch.as_tensor(np.concatenate([ep[k] for ep in rollout]))  # noqa: E731
+    obs, act, old_logp, old_v = cat("obs"), cat("actions"), cat("logprobs"), cat("values")
+    adv, ret = ppo.gae(rollout, args.gamma, args.gae_lambda)
+    adv, ret = torch.tensor(adv, dtype=torch.float32), torch.tensor(ret, dtype=torch.float32)
+    n, fracs = len(obs), []
+    for _ in range(args.update_epochs):
+        for mb in np.array_split(np.random.permutation(n), max(1, n // args.minibatch_size)):
+            _, logp, ent, v = agent.get_action_and_value(obs[mb], act[mb])
+            ratio = (logp - old_logp[mb]).exp()
+            a = adv[mb]
+            if args.norm_adv and len(mb) > 1:
+                a = (a - a.mean()) / (a.std() + 1e-8)
+            pg = ppo.clipped_surrogate(ratio, a, args.clip_coef)
+            vl = ppo.value_loss(v[:, 0], old_v[mb], ret[mb], args.clip_coef, args.clip_vloss)
+            optimizer.zero_grad()
+            (pg - args.ent_coef * ent.mean() + args.vf_coef * vl).backward()
+            torch.nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():
+                log_r = logp - old_logp[mb]
+                kl, old_kl = ((ratio - 1) - log_r).mean(), (-log_r).mean()
+                fracs.append(((ratio - 1).abs() > args.clip_coef).float().mean().item())
+        if args.target_kl is not None and kl > args.target_kl:
+            break
+    y, y_hat = ret.numpy(), old_v.numpy()
+    return {"value_loss": vl.item(), "policy_loss": pg.item(), "entropy": ent.mean().item(),
+            "old_approx_kl": old_kl.item(), "approx_kl": kl.item(), "clipfrac": np.mean(fracs),
+            "explained_variance": np.nan if np.var(y) == 0 else 1 - np.var(y - y_hat) / np.var(y),
+            "batch_size": n, "std": agent.actor_logstd.exp().mean().item()}
+
+
+def random_rollout(lengths, seed, constant_returns=False):
+    rng = np.random.default_rng(seed)
+    eps = []
+    for T in lengths:
+        rewards = rng.normal(size=T).astype(np.float32)
+        values = rng.normal(size=T).astype(np.float32)
+        if constant_returns:  # gamma 0: returns = rewards, all 1; values varied
+            rewards[:] = 1.0
+        eps.append({"obs": rng.random((T, 3), np.float32),
+                    "actions": rng.normal(size=(T, 2)).astype(np.float32),
+                    "logprobs": rng.normal(-2.0, 0.3, T).astype(np.float32),
+                    "values": values, "rewards": rewards, "bootstrap": float(rng.normal())})
+    return eps
+
+
+@pytest.mark.parametrize("case", [
+    # minibatches of 3 and 2 (5 // 2), entropy bonus, gradient clip acting, clipped value loss
+    dict(lengths=[3, 2], args=dict(minibatch_size=2, update_epochs=3, ent_coef=0.05,
+                                   vf_coef=0.5, max_grad_norm=0.1, clip_coef=0.05)),
+    # minibatches of one (no normalisation), no value clip, no advantage normalisation flag off
+    dict(lengths=[3], args=dict(minibatch_size=1, update_epochs=2, clip_vloss=False,
+                                learning_rate=1e-2, max_grad_norm=10.0)),
+    # a minibatch larger than the rollout: one minibatch; an early stop after the first epoch
+    dict(lengths=[4], args=dict(minibatch_size=64, update_epochs=4, target_kl=1e-12,
+                                norm_adv=False, ent_coef=0.1, vf_coef=2.0)),
+    # constant returns (variance 0): no explained variance
+    dict(lengths=[4], constant=True, args=dict(minibatch_size=2, update_epochs=1, gamma=0.0)),
+])
+def test_ppo_update_by_hand_matches_cleanrl_written_out(case):
+    """ppo_update against the update written out, from the same weights and the same shuffles:
+    the same weights after it and the same statistics."""
+    args = ppo.Args(**{"learning_rate": 3e-2, **case["args"]})
+    rollout = random_rollout(case["lengths"], 0, case.get("constant", False))
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    ref = ppo.Agent(3, 2, 8)
+    ref.load_state_dict(agent.state_dict())
+    init = copy.deepcopy(agent.state_dict())
+    np.random.seed(1)
+    got = ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=args.learning_rate),
+                         rollout, args, "cpu")
+    np.random.seed(1)
+    want = cleanrl_update_written_out(ref, torch.optim.Adam(ref.parameters(),
+                                                            lr=args.learning_rate), rollout, args)
+    assert set(got) == set(want)
+    for k in want:
+        if np.isnan(want[k]):
+            assert np.isnan(got[k]), k
+        else:
+            assert got[k] == pytest.approx(want[k], rel=1e-5, abs=1e-7), k
+    for (name, p), q in zip(agent.named_parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, msg=name)
+    assert all(not torch.equal(init[k], v) for k, v in agent.state_dict().items()
+               if k.endswith("weight"))
