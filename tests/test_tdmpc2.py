@@ -262,6 +262,7 @@ def test_q_heads_rule_min_and_avg_of_two_random_heads_of_the_chosen_ensemble(num
         assert logits.shape == (num_q, 2, 3, 101)
         values = tdmpc2.two_hot_inv(logits, m.bins)[:, 0, 0, 0]
         torch.testing.assert_close(values, torch.tensor(net_values), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(m.q(z, a), m.q(z, a, "all", target=False))  # the defaults
     # 'min' / 'avg': two heads drawn by randperm (here forced to heads 1 and 0; with three or
     # more heads a third, smaller one is left out)
     perm = {2: [1, 0], 3: [1, 0, 2], 5: [3, 1, 2, 0, 4]}[num_q]

@@ -29,8 +29,8 @@ CODE = ["envs", "hardware", "mppi.py", "sac.py", "ppo.py", "tdmpc2.py"]
 SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperature or polyak "
             "or log_prob or scales or replay_buffer")
 PPO_UNIT = "hand or bootstrap or surrogate or better or action_mapping or gae"
-# the update rules' tests on stub models (rule), the official entropy term, the gradient norm
-TDMPC2_UNIT = "rule or entropy_term or gradient_norm"
+# the update rules' tests on stub models and hand-made batches (tests/test_tdmpc2.py)
+TDMPC2_UNIT = "rule"
 TDMPC2_RULES = [("TDMPC2", "td_target"), ("TDMPC2", "world_model_loss"), ("TDMPC2", "policy_loss"),
                 ("TDMPC2", "estimate_value"), ("WorldModel", "q")]
 
@@ -68,7 +68,7 @@ TARGETS = {
 }
 
 
-def setup_cfg(path: str, tests: list[str]) -> str:
+def setup_cfg(path: str, tests: list[str], timeout_constant: float = 10.0) -> str:
     def lines(items):
         return "".join(f"\n    {x}" for x in items)
     return (f"[mutmut]\nsource_paths ={lines(CODE)}\nonly_mutate =\n    {path}\n"
@@ -79,7 +79,8 @@ def setup_cfg(path: str, tests: list[str]) -> str:
             # a mutant is stopped after 3 x (its tests' time + 10 s) of wall time (mutmut: 15 x
             # (time + 1 s)): a loop made endless (i += 1 -> i = 1) costs 30 s, not minutes, and
             # a fast test forked on a loaded machine still gets 30 s, so no false timeouts
-            "timeout_multiplier = 3.0\ntimeout_constant = 10.0\n")
+            # (on a machine whose cores are taken by other work, raise --timeout-constant)
+            f"timeout_multiplier = 3.0\ntimeout_constant = {timeout_constant}\n")
 
 
 def scratch_copy(target: str) -> str:
@@ -95,11 +96,11 @@ def scratch_copy(target: str) -> str:
     return work
 
 
-def run_target(target: str, children: int) -> dict:
+def run_target(target: str, children: int, timeout_constant: float = 10.0) -> dict:
     path, tests, patterns = TARGETS[target]
     work = scratch_copy(target)
     with open(os.path.join(work, "setup.cfg"), "w") as f:
-        f.write(setup_cfg(path, tests))
+        f.write(setup_cfg(path, tests, timeout_constant))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     t0 = time.time()
     p = subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(children),
@@ -149,6 +150,9 @@ def main() -> None:
     ap.add_argument("--min-score", type=float, default=90.0,
                     help="percent per target, message-text mutants not counted")
     ap.add_argument("--diffs", action="store_true", help="print each survivor's diff")
+    ap.add_argument("--timeout-constant", type=float, default=10.0,
+                    help="seconds added to each mutant's test time before x3 (a loaded machine "
+                         "needs more: a false timeout counts as killed)")
     a = ap.parse_args()
     if a.list:
         for name, (path, tests, patterns) in TARGETS.items():
@@ -165,7 +169,7 @@ def main() -> None:
         sys.exit("error: mutmut is not installed: pip install -r requirements-dev.txt")
     results = []
     for target in a.targets or list(TARGETS):
-        r = run_target(target, a.children)
+        r = run_target(target, a.children, a.timeout_constant)
         results.append(r)
         print(f"{r['target']:8s} {r['file']:20s} {r['killed']:4d}/{r['counted']:<4d} killed "
               f"{r['score']:5.1f}% ({r['timeouts']} by timeout); {r['score_behaviour']:5.1f}% "
