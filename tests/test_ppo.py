@@ -414,5 +414,7 @@ def test_ppo_update_by_hand_matches_cleanrl_written_out(case):
             assert got[k] == pytest.approx(want[k], rel=1e-5, abs=1e-7), k
     for (name, p), q in zip(agent.named_parameters(), ref.parameters()):
         torch.testing.assert_close(p, q, msg=name)
+    # the actor moved (the critic may not: where the clipped value error is the larger one,
+    # it has no gradient)
     assert all(not torch.equal(init[k], v) for k, v in agent.state_dict().items()
-               if k.endswith("weight"))
+               if k.startswith("actor_mean") and k.endswith("weight"))
