@@ -444,9 +444,10 @@ def test_planner_scoring_rule_stops_at_a_predicted_termination(monkeypatch):
     logit = torch.tensor([[-5.0, 3.0, -5.0, 0.0, -5.0],
                           [-5.0, -5.0, -5.0, 0.0, 2.0],
                           [-5.0, -5.0, 0.5, 0.0, -5.0]])
-    # latent: (steps taken, sample index); the reward: the action's first component + the
-    # steps taken before it (so that it is read from the latent the action is taken in)
-    m.next = lambda z, a: z + torch.tensor([1.0, 0.0])
+    # latent: (steps taken, sample index, sum of the actions taken); the reward: the action's
+    # first component + the steps taken before it (read from the latent the action is taken in)
+    step = torch.tensor([1.0, 0.0])
+    m.next = lambda z, a: torch.cat([z[:, :2] + step, z[:, 2:] + a[:, :1]], 1)
     m.reward = lambda z, a: value_logits(a[..., :1] + z[..., :1], m.bins)
     m.termination = lambda z: logit[z[:, 0].long() - 1, z[:, 1].long()][:, None]
     m.pi = lambda z: (torch.full((len(z), 2), 0.5), torch.full((len(z), 2), -0.5),
@@ -455,10 +456,11 @@ def test_planner_scoring_rule_stops_at_a_predicted_termination(monkeypatch):
     def q(z, a, kind="all", target=False, detach=False):
         assert (kind, target, detach) == ("avg", False, False)
         assert torch.all(z[:, 0] == 3)  # the value of the last latent
+        torch.testing.assert_close(z[:, 2], actions[..., 0].sum(0))  # reached by the actions
         return 10.0 + a[..., :1]  # the prior's sampled action: 10.5
 
     m.q = q
-    z = torch.stack([torch.zeros(N), torch.arange(N, dtype=torch.float32)], 1)
+    z = torch.stack([torch.zeros(N), torch.arange(N, dtype=torch.float32), torch.zeros(N)], 1)
     actions = torch.rand(3, N, 2, generator=torch.Generator().manual_seed(4)) * 2 - 1
     r = actions[..., 0].double() + torch.arange(3.0, dtype=torch.float64)[:, None]
     full = r[0] + 0.9 * r[1] + 0.81 * r[2]
