@@ -418,3 +418,11 @@ def test_ppo_update_by_hand_matches_cleanrl_written_out(case):
     # it has no gradient)
     assert all(not torch.equal(init[k], v) for k, v in agent.state_dict().items()
                if k.startswith("actor_mean") and k.endswith("weight"))
+
+
+@pytest.mark.parametrize("clip, expected", [(True, 0.5 * 1.69), (False, 0.5 * 0.25)])
+def test_value_loss_by_hand_clips_below_a_nonzero_old_value(clip, expected):
+    # V = 1 fell from old V = 2 towards R = 0.5: kept at 2 - 0.2 = 1.8, error 1.3^2 = 1.69, the
+    # larger; unclipped 0.5^2
+    new, old, ret = torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([0.5])
+    assert ppo.value_loss(new, old, ret, 0.2, clip).item() == pytest.approx(expected)
