@@ -362,7 +362,7 @@ def cleanrl_update_written_out(agent, optimizer, rollout, args):
             "batch_size": n, "std": agent.actor_logstd.exp().mean().item()}
 
 
-def random_rollout(lengths, seed, constant_returns=False):
+def random_rollout(lengths, seed, constant_returns=False, tiny=False):
     rng = np.random.default_rng(seed)
     eps = []
     for T in lengths:
@@ -370,6 +370,8 @@ def random_rollout(lengths, seed, constant_returns=False):
         values = rng.normal(size=T).astype(np.float32)
         if constant_returns:  # gamma 0: returns = rewards, all 1; values varied
             rewards[:] = 1.0
+        if tiny:  # gamma 0, V = 0: advantages 0 and 1e-8, their std below the 1e-8 guard
+            rewards[:], values[:] = [0.0, 1e-8], 0.0
         eps.append({"obs": rng.random((T, 3), np.float32),
                     "actions": rng.normal(size=(T, 2)).astype(np.float32),
                     "logprobs": rng.normal(-2.0, 0.3, T).astype(np.float32),
@@ -389,12 +391,15 @@ def random_rollout(lengths, seed, constant_returns=False):
                                 norm_adv=False, ent_coef=0.1, vf_coef=2.0)),
     # constant returns (variance 0): no explained variance
     dict(lengths=[4], constant=True, args=dict(minibatch_size=2, update_epochs=1, gamma=0.0)),
+    # advantages 1e-8 apart: normalised to -+0.29 (std + 1e-8), the signs kept
+    dict(lengths=[2], tiny=True, args=dict(minibatch_size=2, update_epochs=1, gamma=0.0)),
 ])
 def test_ppo_update_by_hand_matches_cleanrl_written_out(case):
     """ppo_update against the update written out, from the same weights and the same shuffles:
     the same weights after it and the same statistics."""
     args = ppo.Args(**{"learning_rate": 3e-2, **case["args"]})
-    rollout = random_rollout(case["lengths"], 0, case.get("constant", False))
+    rollout = random_rollout(case["lengths"], 0, case.get("constant", False),
+                             case.get("tiny", False))
     torch.manual_seed(0)
     agent = ppo.Agent(3, 2, 8)
     ref = ppo.Agent(3, 2, 8)
