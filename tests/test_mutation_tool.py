@@ -38,8 +38,9 @@ def test_targets_name_existing_files_and_functions(target):
 @pytest.mark.parametrize("target", ["sac", "ppo", "tdmpc2"])
 def test_learner_selections_are_unit_tests_only(target):
     _, tests, _ = mutation.TARGETS[target]
-    p = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-o", "addopts=", *tests], cwd=REPO,
-                       capture_output=True, text=True, timeout=600)  # collection only; slow only on a starved machine
+    # collection only: seconds, but minutes on a starved machine
+    p = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-o", "addopts=",
+                        *tests], cwd=REPO, capture_output=True, text=True, timeout=600)
     names = [x for x in p.stdout.splitlines() if "::" in x]
     assert len(names) >= 8, p.stdout
     slow = ("training", "resume", "ctrl_c", "eval_", "bad_input", "residual_with", "hard_target",
