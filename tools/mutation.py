@@ -51,6 +51,15 @@ TARGETS = {
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
+    "mppi": ("mppi.py", ["tests/test_mppi.py", "-k",
+                         "not reset_policy_ and not default_track"],
+             # the controller: footprint, indicator, cost map, model, rewards, solve; not the
+             # baseline script (main, drive_episode: tests/test_user_facing.py) and not the
+             # closed-loop resets and laps (seconds to minutes each)
+             ["mppi.x_" + f + "__mutmut_*" for f in ("scan_points", "footprint_circles",
+                                                      "capsule_returns", "collision_indicator",
+                                                      "contact_side")]
+             + ["mppi.xǁCostMapǁ*", "mppi.xǁMPPIǁ*"]),
     "sac": ("sac.py", ["tests/test_sac.py", "-k", SAC_UNIT],
             [f"sac.x_{f}__mutmut_*" for f in ("td_target", "critic_loss", "policy_loss",
                                               "temperature_loss", "polyak_update")]),
