@@ -339,3 +339,270 @@ def test_reset_policy_leaves_the_wall_with_saturating_tyres_and_the_gap_delays()
     env = envs.make(cfg)
     env.reset(seed=1)
     crash_and_reset(env, (0.0, 0.1))
+
+
+# ------------------------------------------- the planner's terms on a cost map painted by hand
+# rollout_reward reads the cost map only through CostMap.footprint, so a test can paint the
+# levels itself and know every predicted state's cost. The default map: 112 x 112 cells of
+# 0.025 m from x, y = -1.4 m (LiDAR frame); painted stripes span every y.
+T = 10
+
+
+def painted(cfg=None, level=0.0, stripes=()):
+    """A planner whose cost map holds ``level`` everywhere and 1 (lethal) in each stripe
+    x0 <= x < x1 (m, LiDAR frame)."""
+    p = MPPI(cfg or MPPIConfig(num_samples=1), seed=0)
+    cm = p.costmap
+    grid = np.full((cm.n, cm.n), level, np.float32)
+    for x0, x1 in stripes:
+        lo = int(round((x0 - cm.origin) / cm.res))
+        hi = int(round((x1 - cm.origin) / cm.res))
+        grid[lo:hi] = 1.0
+    cm.level[:] = grid.reshape(-1)
+    return p
+
+
+def hold(speed, steering=0.0, k=1):
+    """(T, 2, k) action sequences that hold one command."""
+    act = np.zeros((T, 2, k), np.float32)
+    act[:, 0], act[:, 1] = speed, steering
+    return act
+
+
+def test_reward_terms_and_their_weights_by_hand():
+    # clear, at rest on a uniform level of 0.25: - w_clear 0.25 per step and - w_terminal 0.25
+    # at the end (the terminal pose is the last one: no speed, no reach)
+    p = painted(MPPIConfig(num_samples=1, w_clear=0.5, w_terminal=4.0), level=0.25)
+    assert p.rollout_reward(hold(0.0), 0.0, 0.0)[0] == pytest.approx(-(10 * 0.5 + 4.0) * 0.25)
+    # clear and no cost: w_v v per step, forward and reversing
+    p = painted(MPPIConfig(num_samples=1, w_v=0.5))
+    assert p.rollout_reward(hold(1.0), 1.0, 0.0)[0] == pytest.approx(10 * 0.5)
+    assert p.rollout_reward(hold(-1.0), -1.0, 0.0)[0] == pytest.approx(-10 * 0.5)
+    # in collision all along, at +-1 m/s: -(w_c |v| + w_stuck) - w_clear per step, no speed
+    # reward, and the terminal cost of a lethal end (1): 10 x -(3 + 0.5 + 0.25) - 4
+    cfg = MPPIConfig(num_samples=1, w_v=0.5, w_c=3.0, w_stuck=0.5, w_clear=0.25, w_terminal=4.0)
+    p = painted(cfg, level=1.0)
+    for v in (1.0, -1.0):
+        assert p.rollout_reward(hold(v), v, 0.0)[0] == pytest.approx(-41.5)
+    # the defaults: w_v = w_c = w_clear = 1, w_stuck = 2, w_terminal = 10
+    p = painted(level=1.0)
+    assert p.rollout_reward(hold(1.0), 1.0, 0.0)[0] == pytest.approx(10 * -(1 + 2 + 1) - 10)
+
+
+def test_a_predicted_crash_lasts_for_the_rest_of_the_horizon():
+    # straight on at 3 m/s the CG goes -0.07, -0.04, ..., 0.20 m (LiDAR frame), the front circle
+    # 0.2125 m ahead of it: a one-cell wall at 0.225..0.25 m touches the front circle at step 4
+    # only (0.2325 m). The model would drive through it; the planner keeps it in the wall:
+    # 3 clear steps of w_v v, 7 of -(w_c |v| + w_stuck) - w_clear, and a lethal end
+    p = painted(stripes=[(0.225, 0.25)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(3 * 3.0 - 7 * 6.0 - 10.0)
+    # a contact the rollout starts in (the rear circle at steps 1 and 2: -0.2825, -0.2525 m)
+    # is not a crash: it is clear again once out of it
+    p = painted(stripes=[(-0.3, -0.25)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(2 * -6.0 + 8 * 3.0)
+
+
+def test_terminal_cost_looks_lookahead_seconds_ahead_at_the_last_speed():
+    # the last CG at 0.20 m at 3 m/s: 0.2 s on is 0.80 m, the rear circle there at 0.5875 m,
+    # in a wall at 0.575..0.6 m that the rollout itself never reaches (front circle <= 0.4125)
+    p = painted(stripes=[(0.575, 0.6)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(30.0 - 10.0)
+    p = painted(MPPIConfig(num_samples=1, lookahead=0.1), stripes=[(0.575, 0.6)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(30.0)  # 0.5 m: short of it
+    p = painted(MPPIConfig(num_samples=1, w_terminal=0.0), stripes=[(0.575, 0.6)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(30.0)
+
+
+def test_reset_mode_terminal_cost_checks_reset_face_ahead_of_the_final_pose():
+    # at rest at x = -0.10 m: reset_face 0.6 m ahead puts the front circle at 0.7125 m, in a
+    # wall at 0.7..0.725 m; outside reset mode (no speed: no reach) the end is free
+    p = painted(stripes=[(0.7, 0.725)])
+    assert p.rollout_reward(hold(0.0), 0.0, 0.0, 0.05, reset_mode=True)[0] == pytest.approx(-10.0)
+    assert p.rollout_reward(hold(0.0), 0.0, 0.0, 0.05, reset_mode=False)[0] == 0.0
+    for face in (0.0, 0.3):  # off, or too short to reach the wall
+        p = painted(MPPIConfig(num_samples=1, reset_face=face), stripes=[(0.7, 0.725)])
+        assert p.rollout_reward(hold(0.0), 0.0, 0.0, 0.05, reset_mode=True)[0] == 0.0
+    # at speed the reach is the larger of the two: 3 m/s x 0.2 s = 0.6 m beyond 0.3 m
+    p = painted(MPPIConfig(num_samples=1, reset_face=0.3), stripes=[(0.575, 0.6)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0, 0.01, reset_mode=True)[0] == pytest.approx(20.0)
+
+
+def test_reset_mode_plans_with_the_friction_limit():
+    seen = []
+    p = painted(MPPIConfig(num_samples=1, reset_lateral_accel=1.5))
+    predict = p.predict
+    p.predict = lambda *a: seen.append(a[4]) or predict(*a)
+    p.rollout_reward(hold(1.0), 1.0, 0.0, 0.05, reset_mode=True)
+    p.rollout_reward(hold(1.0), 1.0, 0.0, 0.05, reset_mode=False)
+    assert seen == [1.5, 0.0]
+
+
+def test_actuator_gains_of_each_branch_and_the_steering_slew():
+    # the F1TENTH low-level controller: kp = 10 a_max / 20 accelerating forward, 10 a_max / 5
+    # braking from forward, 2 a_max / 20 braking while reversing (or from rest), 2 a_max / 5
+    # reversing harder; dv = kp * error * dt, within +-a_max dt
+    p = MPPI(MPPIConfig(num_samples=1), seed=0)
+    dt, a = 0.01, 9.51
+    for v0, cmd, kp in [(1.0, 1.5, 10 * a / 20), (1.0, 0.8, 10 * a / 5),
+                        (-0.5, 0.0, 2 * a / 20), (0.0, 1.0, 2 * a / 20),
+                        (-0.5, -1.0, 2 * a / 5)]:
+        v = p.predict(hold(cmd), v0, 0.0, dt).v[0, 0]
+        assert v == pytest.approx(v0 + kp * (cmd - v0) * dt, rel=1e-5), (v0, cmd)
+    assert p.predict(hold(1.0), -1.0, 0.0, dt).v[0, 0] == pytest.approx(-1.0 + 0.951 * 2 * dt)
+    assert p.predict(hold(-1.0), 3.0, 0.0, dt).v[0, 0] == pytest.approx(3.0 - a * dt)  # a_max
+    # steering has no gain: a small error is taken whole, a large one at sv_max dt
+    tan_d = p.predict(hold(1.0, 0.11), 1.0, 0.1, dt).tan_delta
+    assert math.atan(tan_d[0, 0]) == pytest.approx(0.11, rel=1e-5)
+    tan_d = p.predict(hold(1.0, -0.4), 1.0, 0.1, dt).tan_delta
+    assert math.atan(tan_d[0, 0]) == pytest.approx(0.1 - 3.2 * dt, rel=1e-5)
+    assert math.atan(tan_d[1, 0]) == pytest.approx(0.1 - 2 * 3.2 * dt, rel=1e-5)
+
+
+def test_friction_limit_at_low_speed_and_on_both_sides():
+    # at 1 m/s full lock turns at tan(0.4189) / L = 1.35 rad/s; a 1.0 m/s^2 limit allows 1.0
+    p = MPPI(MPPIConfig(num_samples=1), seed=0)
+    for lock in (0.4189, -0.4189):
+        yaw = p.predict(hold(1.0, lock), 1.0, lock, 0.01, lateral_accel=1.0).yaw
+        assert yaw[:, 0] == pytest.approx(math.copysign(1.0, lock) * 0.01 * np.arange(1, T + 1),
+                                          rel=1e-4)
+
+
+# ------------------------------------------------------- solve: the reset rules and the update
+class Spy:
+    """Records what solve asks rollout_reward for (dt, reset_mode, contact) and the actions;
+    answers the real rewards, or ``answer(call number, actions)`` where given."""
+
+    def __init__(self, planner, answer=None, all_hit=False):
+        self.calls, self.actions, self.answer, self.all_hit = [], [], answer, all_hit
+        self.real, self.p = planner.rollout_reward, planner
+        planner.rollout_reward = self
+
+    def __call__(self, actions, speed, steering, dt=None, reset_mode=False, contact=0):
+        self.calls.append((dt, reset_mode, contact))
+        self.actions.append(actions.copy())
+        r = self.real(actions, speed, steering, dt, reset_mode, contact)
+        if self.all_hit:  # as if no sampled plan left the collision
+            self.p._scratch(*actions.shape[::2]).hit[:] = True
+        return r if self.answer is None else self.answer(len(self.calls), actions)
+
+    def take(self):
+        calls, self.calls = self.calls, []
+        return calls
+
+
+FRONT_CONTACT = scan_of_points([(0.1125 + 0.19, 0.0)])  # a post touching the front circle
+REAR_CONTACT = scan_of_points([(-0.15, 0.18)])          # a return beside the rear half
+OPEN = np.full(1081, np.nan)
+
+
+def test_reset_mode_in_a_contact_plans_longer_steps_with_the_contact_side():
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)
+    spy = Spy(p)
+    p.solve(OPEN, 1.0, 0.0)
+    assert spy.take() == [(0.01, False, 0)]  # normal mode: dt 10 ms
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.take()[0] == (0.05, True, 1)  # reset_dt, and the wall is ahead
+    p.solve(REAR_CONTACT, 0.0, 0.0)
+    assert spy.take()[0] == (0.05, True, -1)
+    p = MPPI(MPPIConfig(num_samples=8, contact_rule=False, reset_dt=0.03), seed=0)
+    spy = Spy(p)
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.take()[0] == (0.03, True, 0)  # no contact rule
+
+
+@pytest.mark.parametrize("hold_solves", [10, 3])
+def test_reset_mode_lasts_reset_hold_solves_after_the_last_contact(hold_solves):
+    p = MPPI(MPPIConfig(num_samples=8, reset_hold=hold_solves), seed=0)
+    spy = Spy(p)
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    modes = []
+    for _ in range(hold_solves + 1):
+        spy.take()
+        p.solve(OPEN, 0.0, 0.0)
+        modes.append(spy.calls[0][1])
+    assert modes == [True] * (hold_solves - 1) + [False, False]  # the contact solve counts
+    p.solve(FRONT_CONTACT, 0.0, 0.0)  # a new contact starts it again
+    spy.take()
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.take()[0][1] is True
+    p.reset()  # a fresh start is not a contact
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.take()[0][1] is False
+
+
+def test_reset_mode_while_the_env_reset_is_not_restartable():
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)
+    spy = Spy(p)
+    p.recovering = True
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.take() == [(0.05, True, 0)]
+    p.recovering = False
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.take() == [(0.01, False, 0)]
+    p = MPPI(MPPIConfig(num_samples=8, reset_until_restartable=False), seed=0)
+    spy = Spy(p)
+    p.recovering = True
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.take() == [(0.01, False, 0)]
+
+
+def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
+    # every sample still in collision at reset_dt: solve re-plans at reset_dt_far and takes
+    # that plan's rewards (sample 3 best by far there, sample 5 at reset_dt)
+    def answer(n, actions):
+        r = np.zeros(actions.shape[2])
+        r[5 if n == 1 else 3] = 1.0
+        return r
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)
+    spy = Spy(p, answer, all_hit=True)
+    a = p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    assert a == pytest.approx(spy.actions[1][0, :, 3])
+    p = MPPI(MPPIConfig(num_samples=8, reset_dt_far=0.0), seed=0)  # 0: never
+    spy = Spy(p, answer, all_hit=True)
+    a = p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1)] and a == pytest.approx(spy.actions[0][0, :, 5])
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)  # outside reset mode: never
+    spy = Spy(p, answer, all_hit=True)
+    p.solve(OPEN, 0.0, 0.0)
+    assert spy.calls == [(0.01, False, 0)]
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)  # some plan gets out: no second look
+    spy = Spy(p, answer)
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert len(spy.calls) == 1
+
+
+def test_update_is_the_softmax_of_the_rewards_over_the_temperature():
+    # Eq. (4): the new sequence is sum_k w_k actions_k, w = softmax(R / lambda); the first step
+    # is returned, the rest shifted by one (the last repeated) is the next warm start
+    rewards = np.linspace(0.0, 1.0, 16) ** 2
+    p = MPPI(MPPIConfig(num_samples=16, temperature=0.5), seed=0)
+    spy = Spy(p, lambda n, actions: rewards)
+    first = p.solve(OPEN, 1.0, 0.0)
+    act = spy.actions[0].astype(np.float64)
+    w = np.exp(rewards / 0.5)
+    w /= w.sum()
+    mean = (act * w).sum(axis=2)  # (T, 2)
+    assert first == pytest.approx(mean[0], abs=1e-5)
+    assert p.mean == pytest.approx(np.concatenate((mean[1:], mean[-1:])), abs=1e-5)
+    # a small temperature picks the best sample alone
+    p = MPPI(MPPIConfig(num_samples=16, temperature=0.001), seed=0)
+    spy = Spy(p, lambda n, actions: rewards)
+    assert p.solve(OPEN, 1.0, 0.0) == pytest.approx(spy.actions[0][0, :, 15])
+
+
+def test_samples_are_the_warm_start_plus_gaussian_noise_within_the_bounds():
+    cfg = MPPIConfig(num_samples=2048, noise_speed=0.3, noise_steer=0.05)
+    p = MPPI(cfg, seed=0)
+    spy = Spy(p)
+    p.mean = np.tile([1.0, 0.1], (T, 1))
+    p.mean[0] = [5.0, 0.1]  # beyond the speed bound: sample 0 is the warm start, clipped
+    p.solve(OPEN, 1.0, 0.0)
+    act, warm = spy.actions[0], np.tile([1.0, 0.1], (T - 1, 1))
+    assert act[0, :, 0] == pytest.approx([3.0, 0.1]) and act[1:, :, 0] == pytest.approx(warm)
+    noise = act[1:, :, 1:] - warm[:, :, None]  # (T - 1, 2, K - 1), unclipped here
+    assert noise.mean(axis=(0, 2)) == pytest.approx([0.0, 0.0], abs=0.01)
+    assert noise.std(axis=(0, 2)) == pytest.approx([0.3, 0.05], rel=0.03)
+    assert abs(np.corrcoef(noise[:, 0].ravel(), noise[:, 1].ravel())[0, 1]) < 0.03
+    assert act[:, 0].max() <= 3.0 and act[:, 0].min() >= -1.0  # within the bounds
+    assert act[0, 0, 1:].max() == 3.0  # the first step, around 5 m/s, clipped
