@@ -247,7 +247,36 @@ def test_framer_keeps_what_follows_a_boundary_and_gives_up_on_endless_data():
     with pytest.raises(hokuyo.ScipError, match="boundary"):
         framer.feed(b"0" * 14)
     assert not framer.buf
-    assert hokuyo.ReplyFramer(max_buffer=16).feed(b"0" * 13) == []  # 16 bytes held: not yet
+    held = hokuyo.ReplyFramer(max_buffer=16)
+    assert held.feed(b"0" * 16) == [] and len(held.buf) == 16  # 16 bytes held: not yet
+    with pytest.raises(hokuyo.ScipError, match="boundary"):
+        held.feed(b"0")  # 17
+
+
+def test_framer_cuts_at_every_boundary_of_one_read_the_first_first():
+    framer = hokuyo.ReplyFramer()
+    assert framer.feed(b"BM\n00P\n\nQT\n00P\n\nPP") == [b"BM\n00P\n\n", b"QT\n00P\n\n"]
+    # a stray empty line at the start is a block of its own (parse_reply refuses it), and the
+    # replies after it still come out
+    assert framer.feed(b"\n\n\nBM\n00P\n\n") == [b"PP\n\n", b"\nBM\n00P\n\n"]
+    assert framer.feed(b"\n\nQT\n00P\n\n") == [b"\n\n", b"QT\n00P\n\n"]
+
+
+def test_info_values_keep_their_colons_and_odd_bytes_do_not_raise():
+    def info(body):
+        return body + b";" + bytes((hokuyo.checksum(body),))
+    reply = hokuyo.Reply(b"VV", b"00", [info(b"FIRM:1.0:beta"), info(b"PROD:UST\xb0"),
+                                         info(b"\xb0C:20")])
+    assert hokuyo.parse_params(reply) == {"FIRM": "1.0:beta", "PROD": "UST\ufffd",
+                                          "\ufffdC": "20"}
+
+
+def test_scan_of_two_character_values():
+    # SCIP's 2-char encoding (GS/MS): 12 bits a value; the timestamp keeps its 4 chars
+    block = (b"GS0000000201\n00P\n" + hokuyo.data_line(hokuyo.encode(77, 4))
+             + hokuyo.block_lines(hokuyo.encode_array(np.array([1234, 4095, 0]), 2)) + b"\n")
+    scan = hokuyo.parse_scan(hokuyo.parse_reply(block), width=2)
+    assert scan.ranges_mm.tolist() == [1234, 4095, 0] and scan.timestamp == 77
 
 
 def test_decoder_drops_a_zero_length_header_as_soon_as_it_is_complete():
