@@ -8,7 +8,7 @@ ACCEPTED = [{"num_beams": 1081}, {"steer_max": 0.4189 + 1e-9}, {"wall_radius": 0
             {"inner_radius": 0.0, "wall_radius": 0.7},  # no inner wall: no ring rule
             {"w_v": 0.0, "w_c": 0.0, "collision_margin": 0.0, "obs_delay": 0},
             {"speed_min": 2.99, "speed_max": 3.0}, {"tyre_model": "linear"},
-            {"tyre_model": "saturating"}]
+            {"tyre_model": "saturating"}, {"dynamics": "gym"}, {"dynamics": "corrected"}]
 REFUSED = [({"num_beams": 1082}, "--env.num-beams must be <= 1081"),
            ({"steer_max": 0.4190}, "--env.steer-max must be <= 0.4189"),
            ({"wall_radius": 0.599}, "--env.wall-radius must be >= 0.6"),
@@ -18,7 +18,8 @@ REFUSED = [({"num_beams": 1082}, "--env.num-beams must be <= 1081"),
            ({"w_v": float("inf")}, "--env.w-v must be finite"),
            ({"history": 0}, "--env.history must be > 0"),
            ({"w_c": -1e-9}, "--env.w-c must be >= 0"),
-           ({"tyre_model": "Linear"}, "--env.tyre-model")]
+           ({"tyre_model": "Linear"}, "--env.tyre-model"),
+           ({"dynamics": "Corrected"}, "--env.dynamics")]
 
 
 @pytest.mark.parametrize("kw", ACCEPTED)

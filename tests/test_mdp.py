@@ -225,6 +225,7 @@ class ScriptedCar:
     def __init__(self, start, steps, resume=None):
         self.start_reading, self.steps, self.resume_reading = start, list(steps), resume
         self.commands = []
+        self.holds = 0
 
     def start(self, seed):
         return self.start_reading
@@ -234,7 +235,7 @@ class ScriptedCar:
         return self.steps.pop(0)
 
     def hold(self):
-        pass
+        self.holds += 1
 
     def resume(self):
         return self.resume_reading
@@ -246,14 +247,14 @@ class ScriptedCar:
         return {}
 
 
-def reading(speed, hit=False, ahead=3.0):
+def reading(speed, hit=False, ahead=3.0, held=""):
     """A reading of that speed; ``hit``: beam 0 at 5 cm (the scripted indicator's collision);
-    ``ahead``: the range straight ahead (beam 540)."""
+    ``ahead``: the range straight ahead (beam 540); ``held``: the car stopped itself."""
     scan = np.full(1081, 3.0)
     scan[0] = 0.05 if hit else 3.0
     scan[540] = ahead
     return envs.Reading(speed=speed, steering=0.0, yaw_rate=0.0, accel_x=0.0, accel_y=0.0,
-                        scan=scan, stamp=0.0)
+                        scan=scan, stamp=0.0, held=held)
 
 
 def scripted_env(car, base=(1.0, 0.1), **kw):
@@ -303,3 +304,116 @@ def test_restart_needs_consecutive_clear_steps_without_collision_or_a_wall_ahead
     # clear counts 1, 0, 1, 0, 1, 2, 3: seven steps (of the eight scripted), all with the base action
     assert info["reset_steps"] == 7 and not info["reset_timeout"] and not info["collision"]
     assert car.commands[1:] == [(-1.0, 0.2)] * 7
+
+
+def test_every_entry_of_a_step_is_normalised_over_its_bounds_by_hand():
+    scan = np.full(1081, 3.0)
+    scan[0], scan[63], scan[127] = np.nan, 9.0, 1.5  # kept beams 0, 1, 2: no return, far, near
+    start = envs.Reading(speed=1.0, steering=0.2, yaw_rate=2.0, accel_x=-5.0, accel_y=10.0,
+                         scan=scan, stamp=0.0)
+    over = envs.Reading(speed=9.0, steering=-0.5, yaw_rate=20.0, accel_x=-30.0, accel_y=30.0,
+                        scan=np.full(1081, 0.6), stamp=0.0)
+    env = scripted_env(ScriptedCar(start, [over]), base=(1.0, 0.1))
+    obs, _ = env.reset(seed=0)
+    s = 2 * 0.4189
+    # v over -3..4, yaw rate -8..8, a_x and a_y -20..20, steering +-0.4189
+    assert obs[50:55] == pytest.approx([4 / 7, 10 / 16, 15 / 40, 30 / 40, (0.2 + 0.4189) / s])
+    # ranges over 0..range_max (6 m): no return counts as range_max, beyond it clipped
+    assert obs[55:58] == pytest.approx([1.0, 1.0, 0.25]) and obs[58:73] == pytest.approx(0.5)
+    assert obs[73:75] == pytest.approx([2 / 4, (0.1 + 0.4189) / s])  # the base action
+    obs, *_ = env.step(np.zeros(2))
+    assert obs[50:75] == pytest.approx([1, 1, 0, 1, 0] + [0.1] * 18 + [0.5, (0.1 + 0.4189) / s])
+
+
+class Recovering(StandIn):
+    """A stand-in that records the ``recovering`` flag the env sets before each call."""
+
+    def __init__(self, action=(-1.0, 0.0)):
+        super().__init__(action)
+        self.recovering, self.seen = False, []
+
+    def __call__(self, reading):
+        self.seen.append(self.recovering)
+        return self.action
+
+
+def test_the_reset_policy_is_told_it_recovers_until_the_state_is_restartable():
+    drive_out = [reading(-0.5, ahead=0.3), reading(-0.5), reading(-0.5, hit=True), reading(-0.5),
+                 reading(-0.5), reading(0.5)]
+    car = ScriptedCar(reading(0.5), [reading(1.0, hit=True)] + drive_out,
+                      resume=reading(0.0, hit=True))
+    base = Recovering()
+    env = envs.ResetFreeEnv(car, EnvConfig(restart_clear_steps=2), base,
+                            lambda scan: bool(scan[0] < 0.1))
+    env.reset(seed=0)
+    env.step(np.zeros(2))  # the collision: no reset yet, not recovering
+    assert base.seen == [False] * 4
+    base.seen.clear()
+    _, info = env.reset()
+    # resume (hit), wall ahead, clear, hit, clear, clear: restartable after the last two
+    assert base.seen == [True, True, False, True, False, False] and info["reset_steps"] == 5
+    assert base.recovering is False  # the reset is over
+    env.step(np.zeros(2))
+    assert base.seen[-1] is False
+    # a reset that gives up in the wall ends recovering too
+    car = ScriptedCar(reading(0.5), [reading(1.0, hit=True)] + [reading(0.0, hit=True)] * 3,
+                      resume=reading(0.0, hit=True))
+    base = Recovering()
+    env = envs.ResetFreeEnv(car, EnvConfig(max_reset_steps=2), base,
+                            lambda scan: bool(scan[0] < 0.1))
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    with pytest.warns(UserWarning, match="restartable"):
+        _, info = env.reset()
+    assert info["reset_timeout"] and base.seen[-3:] == [True] * 3 and base.recovering is False
+    env.step(np.zeros(2))
+    assert base.seen[-1] is False
+
+
+def test_a_held_reading_truncates_and_the_reset_counts_from_the_reading_after_it():
+    # the car stopped itself (a pause, the deadman): the episode ends truncated even in a
+    # contact, and the car is held once
+    car = ScriptedCar(reading(0.5), [reading(1.0), reading(1.0, hit=True, held="deadman")])
+    env = scripted_env(car, w_v=1.0, w_c=1.0)
+    env.reset(seed=0)
+    assert env.step(np.zeros(2))[2:4] == (False, False) and car.holds == 0
+    _, r, term, trunc, info = env.step(np.zeros(2))
+    assert (term, trunc, info["held"]) == (False, True, "deadman") and car.holds == 1
+    # during a reset, a held reading is replaced by the car's fresh reading after it (here
+    # still in the wall): the clear count starts again from it
+    drive_out = [reading(-0.5), reading(-0.5, held="pause"), reading(-0.5), reading(-0.5)]
+    car = ScriptedCar(reading(0.5), [reading(1.0, hit=True)] + drive_out,
+                      resume=reading(0.0, hit=True))
+    env = scripted_env(car, restart_clear_steps=2)
+    env.reset(seed=0)
+    assert env.step(np.zeros(2))[2] and car.holds == 1
+    _, info = env.reset()
+    assert info["reset_steps"] == 4 and not info["collision"]
+
+
+def test_truncation_at_max_episode_steps_and_a_collision_on_that_step_terminates():
+    car = ScriptedCar(reading(0.5), [reading(1.0)] * 3 + [reading(1.0)] * 2
+                      + [reading(1.0, hit=True)], resume=reading(1.0))
+    env = scripted_env(car, max_episode_steps=3)
+    env.reset(seed=0)
+    ends = [env.step(np.zeros(2))[2:4] for _ in range(3)]
+    assert ends == [(False, False), (False, False), (False, True)] and car.holds == 1
+    _, info = env.reset()  # restartable: straight on, the step count from 0
+    assert info["reset_steps"] == 0
+    ends = [env.step(np.zeros(2))[2:4] for _ in range(3)]
+    assert ends == [(False, False), (False, False), (True, False)] and car.holds == 2
+
+
+@pytest.mark.parametrize("beam, distance, restartable", [
+    (620, 0.3, False),   # 80 beams (0.349 rad) off the nose: inside the 0.35 rad sector
+    (621, 0.3, True),    # 0.353 rad: outside it
+    (460, 0.3, False),   # the same on the right
+    (459, 0.3, True),
+    (540, 0.45, True),   # at the free distance: free
+    (540, 0.449, False)])
+def test_restartable_sector_and_distance_edges(beam, distance, restartable):
+    start = reading(0.0)
+    start.scan[beam] = distance
+    env = scripted_env(ScriptedCar(start, []))
+    env.reset(seed=0)
+    assert env.unwrapped.restartable() is restartable
