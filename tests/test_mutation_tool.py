@@ -22,10 +22,15 @@ def test_targets_name_existing_files_and_functions(target):
     assert files and all(os.path.isfile(os.path.join(REPO, t)) for t in files)
     source = open(os.path.join(REPO, path)).read()
     for p in patterns or []:  # mutmut names: module.x_function / module.xǁClassǁmethod
-        m = re.match(r"[\w.]+\.x(?:ǁ(\w+)ǁ\*|_(\w*?)(?:__mutmut_)?\*)$", p)
+        m = re.match(r"[\w.]+\.x(?:ǁ(\w+)ǁ(?:(\w+?)__mutmut_)?\*|_(\w*?)(?:__mutmut_)?\*)$", p)
         assert m, p
-        cls, fn = m.groups()
-        assert (f"class {cls}" in source) if cls else (not fn or f"def {fn}(" in source), p
+        cls, method, fn = m.groups()
+        if cls:  # the class, and the method inside it
+            assert f"class {cls}" in source, p
+            body = re.split(rf"\nclass {cls}\b", source, maxsplit=1)[1].split("\nclass ", 1)[0]
+            assert not method or f"    def {method}(" in body, p
+        else:
+            assert not fn or f"def {fn}(" in source, p
     cfg = mutation.setup_cfg(path, tests)
     assert f"only_mutate =\n    {path}\n" in cfg and "[mutmut]" in cfg
 

@@ -30,6 +30,8 @@ SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperatur
             "or log_prob or scales or replay_buffer")
 PPO_UNIT = "hand or bootstrap or surrogate or better or action_mapping or gae"
 
+MPPI_FAST = "not reset_policy_ and not default_track"
+
 # the codecs' fuzz tests of 500-2000 examples each: a minute per mutant of the decoder under
 # load; left out, they can only lower the score (their decisive cases are explicit tests)
 SLOW_PROPERTIES = ["random_bytes_never_raises", "frame_between_garbage", "corrupted_or_truncated",
@@ -51,15 +53,19 @@ TARGETS = {
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
-    "mppi": ("mppi.py", ["tests/test_mppi.py", "-k",
-                         "not reset_policy_ and not default_track"],
-             # the controller: footprint, indicator, cost map, model, rewards, solve; not the
-             # baseline script (main, drive_episode: tests/test_user_facing.py) and not the
-             # closed-loop resets and laps (seconds to minutes each)
-             ["mppi.x_" + f + "__mutmut_*" for f in ("scan_points", "footprint_circles",
-                                                      "capsule_returns", "collision_indicator",
-                                                      "contact_side")]
-             + ["mppi.xǁCostMapǁ*", "mppi.xǁMPPIǁ*"]),
+    # mppi.py in two targets of a few hundred mutants each: the planner's rules (the collision
+    # indicator, the contact side, the cost terms of rollout_reward, solve's reset rules and
+    # update) and its model (the cost map and the kinematic prediction). Not the baseline
+    # script (main, drive_episode: tests/test_user_facing.py), not the closed-loop resets and
+    # laps (seconds to minutes each)
+    "mppi": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
+             [f"mppi.x_{f}__mutmut_*" for f in ("footprint_circles", "capsule_returns",
+                                                 "collision_indicator", "contact_side")]
+             + [f"mppi.xǁMPPIǁ{f}__mutmut_*" for f in ("rollout_reward", "solve", "reset")]),
+    "mppi_model": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
+                   [f"mppi.xǁCostMapǁ{f}__mutmut_*" for f in ("__init__", "build", "_unknown",
+                                                               "lookup", "footprint")]
+                   + ["mppi.xǁMPPIǁpredict__mutmut_*"]),
     "sac": ("sac.py", ["tests/test_sac.py", "-k", SAC_UNIT],
             [f"sac.x_{f}__mutmut_*" for f in ("td_target", "critic_loss", "policy_loss",
                                               "temperature_loss", "polyak_update")]),
