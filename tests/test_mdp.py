@@ -417,3 +417,75 @@ def test_restartable_sector_and_distance_edges(beam, distance, restartable):
     env = scripted_env(ScriptedCar(start, []))
     env.reset(seed=0)
     assert env.unwrapped.restartable() is restartable
+
+
+class SpeedBase(StandIn):
+    """A base policy whose action depends on the reading: (speed / 2, 0.01 * speed)."""
+
+    def __call__(self, reading):
+        return np.array([reading.speed / 2, 0.01 * reading.speed])
+
+
+class TickRecorder:
+    """Stands in for envs.ticklog.TickLog: keeps what the env hands it."""
+
+    def __init__(self):
+        self.ticks, self.events, self.closed = [], [], False
+
+    def record(self, phase, reading, collision, sent, arrived, car=None, **tick):
+        self.ticks.append((phase, reading.speed, collision, sent, arrived, tick))
+
+    def event(self, kind, detail=None):
+        self.events.append((kind, detail))
+
+    def close(self):
+        self.closed = True
+
+
+def test_step_info_names_the_base_actions_of_both_states_and_the_tick_log_gets_every_tick():
+    car = ScriptedCar(reading(0.5), [reading(1.0), reading(2.0, hit=True), reading(-1.0),
+                                     reading(-1.0)], resume=reading(0.0, hit=True))
+    env = envs.ResetFreeEnv(car, EnvConfig(restart_clear_steps=2), SpeedBase(),
+                            lambda scan: bool(scan[0] < 0.1))
+    log = env.tick_log = TickRecorder()
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([[2.0, 0.1]]))  # a (1, 2) batch of one action
+    assert info["base_action"] == pytest.approx([0.25, 0.005])  # of the state stepped from
+    assert info["next_base_action"] == pytest.approx([0.5, 0.01])  # of the state reached
+    assert info["applied_action"] == pytest.approx([2.0, 0.1])
+    env.step(np.array([1.0, 0.0]))  # the collision
+    env.reset()
+    phases = [t[0] for t in log.ticks]
+    assert phases == ["start", "learner", "learner", "resume", "reset", "reset"]
+    assert [t[1:3] for t in log.ticks] == [(0.5, False), (1.0, False), (2.0, True),
+                                           (0.0, True), (-1.0, False), (-1.0, False)]
+    assert all(isinstance(t[3], float) and t[3] <= t[4] for t in log.ticks)  # sent, arrived
+    learner = log.ticks[1][5]
+    assert learner["applied"] == pytest.approx([2.0, 0.1]) and learner["reward"] == 1.0
+    assert learner["base"] == pytest.approx([0.25, 0.005])
+    assert learner["learner"] == pytest.approx([2.0, 0.1])
+    assert not learner["override"] and not learner["nonfinite"] and learner["episode_step"] == 1
+    reset = log.ticks[4][5]  # the reset drives the base action of the contact (0 m/s)
+    assert reset["applied"] == pytest.approx([0.0, 0.0]) and reset["base"] == pytest.approx([0.0, 0.0])
+    assert [e[0] for e in log.events] == ["episode_start", "episode_start"]
+    assert log.events[1][1] == {"reset_steps": 2, "reset_timeout": False, "seed": None}
+    assert log.events[0][1]["seed"] == 0
+    closed = []
+    car.close = lambda: closed.append("car") or None
+    env.close()
+    assert closed == ["car"] and log.closed
+    with pytest.raises(ValueError, match=r"got shape \(3,\)"):
+        env.step(np.zeros(3))
+
+
+def test_close_without_a_tick_log_closes_the_car():
+    car = ScriptedCar(reading(0.5), [])
+    closed = []
+    car.close = lambda: closed.append("car")
+    env = scripted_env(car)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(2))
+    assert car.commands == []
+    env.reset(seed=0)
+    env.close()
+    assert closed == ["car"]
