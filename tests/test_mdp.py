@@ -138,7 +138,7 @@ def test_truncation_after_500_steps():
         _, _, term, trunc, info = env.step(np.array([0.0, 0.0]))
         assert not term
         assert trunc == (k == 499)
-    assert info["episode_path"].shape == (500, 3)
+    assert info["episode_path"].shape == (500, 3) and info["episode_path"].dtype == np.float32
 
 
 def test_seeded_reset_restarts_from_the_initial_pose_and_reseeds():
@@ -465,6 +465,10 @@ def test_step_info_names_the_base_actions_of_both_states_and_the_tick_log_gets_e
     assert learner["base"] == pytest.approx([0.25, 0.005])
     assert learner["learner"] == pytest.approx([2.0, 0.1])
     assert not learner["override"] and not learner["nonfinite"] and learner["episode_step"] == 1
+    assert (learner["terminated"], learner["truncated"]) == (False, False)
+    assert learner["info"]["next_base_action"] == pytest.approx([0.5, 0.01])
+    crash = log.ticks[2][5]
+    assert (crash["terminated"], crash["truncated"], crash["episode_step"]) == (True, False, 2)
     reset = log.ticks[4][5]  # the reset drives the base action of the contact (0 m/s)
     assert reset["applied"] == pytest.approx([0.0, 0.0]) and reset["base"] == pytest.approx([0.0, 0.0])
     assert [e[0] for e in log.events] == ["episode_start", "episode_start"]
