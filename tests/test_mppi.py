@@ -606,3 +606,38 @@ def test_samples_are_the_warm_start_plus_gaussian_noise_within_the_bounds():
     assert abs(np.corrcoef(noise[:, 0].ravel(), noise[:, 1].ravel())[0, 1]) < 0.03
     assert act[:, 0].max() <= 3.0 and act[:, 0].min() >= -1.0  # within the bounds
     assert act[0, 0, 1:].max() == 3.0  # the first step, around 5 m/s, clipped
+
+
+def test_capsule_returns_edges_defaults_and_only_the_returns_inside():
+    # the defaults are the F1TENTH car's: 0.58 x 0.31 m, margin 0.05, LiDAR 0.10 m ahead
+    assert capsule_returns(scan_of_points([(-0.1, 0.20)])).size == 1
+    assert capsule_returns(scan_of_points([(-0.1, 0.21)])).size == 0
+    # without the margin the radius is width / 2: 0.16 m beside the middle circle is outside
+    assert capsule_returns(scan_of_points([(-0.1, 0.15)]), margin=0.0).size == 1
+    assert capsule_returns(scan_of_points([(-0.1, 0.16)]), margin=0.0).size == 0
+    # the LiDAR's position: with it at the CG the front circle reaches 0.2125 + 0.205 m
+    assert collision_indicator(scan_of_points([(0.41, 0.0)]), lidar_x=0.0)
+    assert not collision_indicator(scan_of_points([(0.42, 0.0)]), lidar_x=0.0)
+    # the 20 mm minimum range is a return, below it an error code
+    at_min = np.full(1081, np.nan)
+    at_min[540] = mppi.LIDAR_MIN_RANGE
+    assert collision_indicator(at_min)
+    at_min[540] = 0.0199
+    assert not collision_indicator(at_min)
+    # a return near the car but outside the capsule is not one of its returns
+    near = scan_of_points([(0.1125 + 0.19, 0.0), (-0.15, 0.25)])
+    assert capsule_returns(near) == pytest.approx([0.1 + 0.1125 + 0.19], abs=1e-9)
+    assert contact_side(capsule_returns(near)) == 1
+
+
+def test_solve_takes_the_contact_from_the_planner_footprint():
+    # the capsule reaches 0.1125 + 0.205 m ahead of the LiDAR: a return at 0.4 m is clear of
+    # it, and inside it with a margin 0.1 m wider (the planner's collision_margin)
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)
+    spy = Spy(p)
+    p.solve(scan_of_points([(0.4, 0.0)]), 0.0, 0.0)
+    assert spy.take() == [(0.01, False, 0)]
+    p = MPPI(MPPIConfig(num_samples=8, collision_margin=0.15), seed=0)
+    spy = Spy(p)
+    p.solve(scan_of_points([(0.4, 0.0)]), 0.0, 0.0)
+    assert spy.take()[0] == (0.05, True, 1)
