@@ -400,6 +400,28 @@ def test_a_predicted_crash_lasts_for_the_rest_of_the_horizon():
     # is not a crash: it is clear again once out of it
     p = painted(stripes=[(-0.3, -0.25)])
     assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(2 * -6.0 + 8 * 3.0)
+    # ... and a new hit after it is a crash again (steps 1-2 in contact, 3 clear, 4 on: crash)
+    p = painted(stripes=[(-0.3, -0.25), (0.225, 0.25)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(-12.0 + 3.0 - 42.0 - 10.0)
+    # a crash at the second step (the front circle at 0.1725 m) lasts from there
+    p = painted(stripes=[(0.15, 0.175)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(3.0 - 9 * 6.0 - 10.0)
+
+
+@pytest.mark.parametrize("speed, stripe, contact, stuck", [
+    (1.0, (0.1, 0.125), 1, True),     # the front circle in the wall at step 1 only, driving on
+    (1.0, (0.1, 0.125), -1, False),   # the same with the wall said to be behind: it leaves
+    (1.0, (0.1, 0.125), 0, False),    # no contact rule
+    (-1.0, (-0.35, -0.3), -1, True),  # the rear circle in the wall, reversing into it
+    (-1.0, (-0.35, -0.3), 1, False)])
+def test_contact_rule_on_a_hand_painted_wall(speed, stripe, contact, stuck):
+    # at 1 m/s the CG goes -0.09 ... 0.0 m: a rollout that starts in the contact and moves
+    # toward it stays there: 10 steps of -(w_c |v| + w_stuck) - w_clear and a lethal end;
+    # otherwise it is clear after the contact (1 to 3 steps of -4, then w_v v)
+    p = painted(stripes=[stripe])
+    r = p.rollout_reward(hold(speed), speed, 0.0, 0.01, reset_mode=False, contact=contact)[0]
+    steps_in = 1 if speed > 0 else 3  # the rear circle at -0.3225, -0.3325, -0.3425 m
+    assert r == pytest.approx(-50.0 if stuck else -4.0 * steps_in + speed * (10 - steps_in))
 
 
 def test_terminal_cost_looks_lookahead_seconds_ahead_at_the_last_speed():
