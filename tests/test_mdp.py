@@ -493,3 +493,18 @@ def test_close_without_a_tick_log_closes_the_car():
     env.reset(seed=0)
     env.close()
     assert closed == ["car"]
+
+
+def test_defaults_spaces_and_an_out_of_bounds_base_action():
+    car = ScriptedCar(reading(0.5), [reading(1.0)])
+    env = scripted_env(car, base=(5.0, -1.0))  # residual defaults to off: full commands
+    assert env.action_space.high.tolist() == pytest.approx([3.0, 0.4189])
+    assert env.action_space.dtype == np.float32 and env.action_space.low.dtype == np.float32
+    assert env.observation_space.low.max() == 0.0 and env.observation_space.high.min() == 1.0
+    _, info = env.reset(seed=0)
+    assert info["base_action"] == pytest.approx([3.0, -0.4189])  # clipped to the bounds
+    res = envs.ResetFreeEnv(ScriptedCar(reading(0.5), []), EnvConfig(), StandIn(), lambda s: False,
+                            residual=True)
+    assert res.action_space.high.dtype == np.float32 and res.action_space.low.dtype == np.float32
+    with pytest.raises(ValueError, match="render_mode"):
+        envs.ResetFreeEnv(car, EnvConfig(), StandIn(), lambda s: False, render_mode="human")
