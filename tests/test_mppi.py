@@ -663,3 +663,26 @@ def test_solve_takes_the_contact_from_the_planner_footprint():
     spy = Spy(p)
     p.solve(scan_of_points([(0.4, 0.0)]), 0.0, 0.0)
     assert spy.take()[0] == (0.05, True, 1)
+
+
+def test_terminal_cost_is_read_at_the_last_state_of_a_turning_accelerating_rollout():
+    # on a map whose level rises along x and y (never lethal), with w_clear 0 the reward is the
+    # speed terms plus - w_terminal x the level under the capsule at the last CG carried on
+    # lookahead x the last speed along the last step's heading, turned as the last yaw
+    p = MPPI(MPPIConfig(num_samples=1, w_clear=0.0), seed=0)
+    cm = p.costmap
+    i, j = np.meshgrid(np.arange(cm.n), np.arange(cm.n), indexing="ij")
+    cm.level[:] = (0.9 * (i + 2 * j) / (3 * cm.n)).astype(np.float32).reshape(-1)
+    act = hold(3.0, 0.4)
+    roll = p.predict(act, 1.0, 0.0, 0.01)
+    x, y, v = roll.x[:, 0].copy(), roll.y[:, 0].copy(), roll.v[:, 0].copy()
+    ch, sh = roll.cos_heading[-1, 0], roll.sin_heading[-1, 0]
+    cy, sy = roll.cos_yaw[-1, 0], roll.sin_yaw[-1, 0]
+    assert v[-1] > v[-2] + 0.05 and abs(math.atan2(sh, ch)) > 0.05  # accelerating, turning
+    f32 = np.float32
+    reach = v[-1] * 0.2
+    level = cm.footprint(np.array([x[-1] + reach * ch], f32), np.array([y[-1] + reach * sh], f32),
+                         np.array([cy], f32), np.array([sy], f32))[0]
+    assert 0.05 < level < 1.0
+    r = p.rollout_reward(act, 1.0, 0.0)[0]
+    assert r == pytest.approx(v.sum() - 10.0 * level, rel=1e-5)
