@@ -27,7 +27,7 @@ def test_targets_name_existing_files_and_functions(target):
         cls, method, fn = m.groups()
         if cls:  # the class, and the method inside it
             assert f"class {cls}" in source, p
-            body = source.split(f"class {cls}", 1)[1].split("\nclass ", 1)[0]
+            body = re.split(rf"\nclass {cls}\b", source, maxsplit=1)[1].split("\nclass ", 1)[0]
             assert not method or f"    def {method}(" in body, p
         else:
             assert not fn or f"def {fn}(" in source, p
