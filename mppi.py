@@ -68,15 +68,18 @@ class MPPIConfig:
     """s per prediction step in reset mode (in collision now, or within reset_hold solves of
     it): the reset policy must see itself out of the contact, which 10 x 10 ms cannot"""
     reset_dt_far: float = 0.1
-    """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision
-    (0 = never re-plan).
+    """s per prediction step in reset mode when no plan at reset_dt ever leaves the collision,
+    or none ends facing open space (reset_face) (0 = never re-plan).
     From rest beside the wall, reverse speed builds up with a 0.26 s time constant and the
     curved wall follows a car backing along it: within 10 x 50 ms no sample got clear, every
     plan then only paid the in-collision cost, the standing-still warm start won every solve
     and the car parked in the margin for good (the 1000-step resets of the sim-to-real gap
     runs). Only then, not for every reset-mode solve: with the longer step always, plans
     that start in contact pushed on through the wall and stalled resets on the emulated car
-    (see the contact rule in rollout_reward)"""
+    (see the contact rule in rollout_reward). Stopped nose to the wall, clear of it but
+    closer than reset_face, no plan of 10 x 50 ms could back far enough to face open space:
+    all paid the same terminal cost, the mean command dithered at +-0.2 m/s and the reset
+    ran to its cap (4 of 1800 resets after random crashes at 3.0 m, commit 48a4347)"""
     reset_lateral_accel: float = 2.45
     """m/s^2, the most lateral acceleration the reset-mode model allows (mu g on the paper's
     floor, mu = 0.25): yaw rate at most this / |v|. With tyres that saturate, the car cannot
@@ -527,6 +530,7 @@ class MPPI:
         ty = ys[-1] + reach * roll.sin_heading[-1]
         term = self.costmap.footprint(tx, ty, cos_y[-1], sin_y[-1])
         term[hit[-1]] = 1.0
+        b.face_blocked = bool(reset_mode and c.reset_face > 0 and (term >= 1.0).all())
         r[-1] -= f32(c.w_terminal) * term
         return r.sum(axis=0, dtype=np.float64)
 
@@ -563,7 +567,8 @@ class MPPI:
         np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode, contact)
-        if reset_mode and c.reset_dt_far > 0 and b.hit.all():  # no plan gets out: look further
+        # no plan gets out, or none ends facing open space: look further
+        if reset_mode and c.reset_dt_far > 0 and (b.hit.all() or b.face_blocked):
             reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode,
                                          contact)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)

@@ -266,6 +266,28 @@ def test_reset_policy_restores_a_restartable_state_from_wall_contacts():
     assert max(steps) < 1000  # 20 s
 
 
+@pytest.mark.parametrize("x, seed", [(-2.45, 0), (-2.45, 1), (-2.55, 1)])
+def test_reset_policy_backs_away_from_a_wall_it_stopped_facing(x, seed):
+    """Stopped nose to the wall, out of contact but closer than the restart distance (the state
+    of 4 of 1800 capped resets after random crashes at 3.0 m): every plan of 10 x 50 ms still
+    ended facing the wall, all paid the same terminal cost and the car dithered at +-0.2 m/s
+    until the cap (400, 400 and 219 steps here before the fix); the reset policy then looks
+    further (MPPIConfig.reset_dt_far) and backs away."""
+    cfg = envs.EnvConfig(tyre_model="saturating", max_reset_steps=400)
+    env = envs.make(cfg)
+    env.reset(seed=seed)
+    car, base = env.unwrapped.car, env.unwrapped.base_policy
+    car.state = (x, -0.08, 0.0, 0.0, math.pi - 0.12, 0.0, 0.0)  # 0.45-0.55 m from the wall
+    car.readings.extend([car._sense(0.0, 0.0)] * len(car.readings))  # at rest: late = now
+    base.mean = np.zeros((base.cfg.horizon, 2))
+    env.unwrapped.reading = car.readings[0]
+    assert not env.unwrapped.indicator(car.readings[0].scan) and not env.unwrapped.restartable()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a reset timeout would warn
+        _, info = env.reset()
+    assert not info["reset_timeout"] and info["reset_steps"] < 100  # 2 s (17-40 steps)
+
+
 def test_on_the_default_track_the_baseline_laps_and_only_sometimes_collides():
     """The calibrated arena's point (README): the baseline at temperature 0.1 drives whole
     500-step episodes at speed and still touches the wall now and then."""
@@ -280,7 +302,9 @@ def test_on_the_default_track_the_baseline_laps_and_only_sometimes_collides():
         assert not info["reset_timeout"]
     laps = [e for e in episodes if not e["collision"]]
     assert all(e["length"] == cfg.max_episode_steps for e in laps)
-    assert len(laps) >= 4 and len(laps) <= 14  # laps, and collides too
+    # laps, and collides too: at the grid's 27% collision share, 0 collisions in 16 episodes has
+    # a chance of 0.7% (binomial), fewer than 4 laps far less
+    assert len(laps) >= 4 and len(laps) <= 15
     assert min(e["mean_speed"] for e in laps) > 2.5  # m/s: at speed, not parked
     assert all(1.0 < e["return"] / e["length"] for e in laps)
 
@@ -494,8 +518,9 @@ class Spy:
     """Records what solve asks rollout_reward for (dt, reset_mode, contact) and the actions;
     answers the real rewards, or ``answer(call number, actions)`` where given."""
 
-    def __init__(self, planner, answer=None, all_hit=False):
+    def __init__(self, planner, answer=None, all_hit=False, face_blocked=None):
         self.calls, self.actions, self.answer, self.all_hit = [], [], answer, all_hit
+        self.face_blocked = face_blocked
         self.real, self.p = planner.rollout_reward, planner
         planner.rollout_reward = self
 
@@ -505,6 +530,8 @@ class Spy:
         r = self.real(actions, speed, steering, dt, reset_mode, contact)
         if self.all_hit:  # as if no sampled plan left the collision
             self.p._scratch(*actions.shape[::2]).hit[:] = True
+        if self.face_blocked is not None:  # as if every (or some) plan ended facing a wall
+            self.p._scratch(*actions.shape[::2]).face_blocked = self.face_blocked
         return r if self.answer is None else self.answer(len(self.calls), actions)
 
     def take(self):
@@ -589,9 +616,30 @@ def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
     p.solve(OPEN, 0.0, 0.0)
     assert spy.calls == [(0.01, False, 0)]
     p = MPPI(MPPIConfig(num_samples=8), seed=0)  # some plan gets out: no second look
-    spy = Spy(p, answer)
+    spy = Spy(p, answer, face_blocked=False)
     p.solve(FRONT_CONTACT, 0.0, 0.0)
     assert len(spy.calls) == 1
+    # out of the contact, but no plan ends facing open space (the reset_face check): look further
+    p = MPPI(MPPIConfig(num_samples=8), seed=0)
+    spy = Spy(p, answer, face_blocked=True)
+    a = p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    assert a == pytest.approx(spy.actions[1][0, :, 3])
+
+
+def test_face_blocked_is_set_only_when_every_plan_ends_facing_a_wall():
+    wall = scan_of_points([(0.6 + 0.1 * i, y) for i in range(4) for y in np.linspace(-1, 1, 41)])
+    p = MPPI(MPPIConfig(num_samples=64), seed=0)
+    acts = np.zeros((10, 2, 64), np.float32)  # standing still, 0.5-0.8 m from the wall ahead
+    p.costmap.build(wall)
+    p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=True)
+    assert p._scratch(10, 64).face_blocked  # 0.6 m ahead of every final pose is the wall
+    acts[:, 0, 7] = -1.0  # one plan backs away at 1 m/s: clear after 0.5 s
+    p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=True)
+    assert not p._scratch(10, 64).face_blocked
+    acts[:, 0, 7] = 0.0
+    p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=False)  # not a reset: no face check
+    assert not p._scratch(10, 64).face_blocked
 
 
 def test_update_is_the_softmax_of_the_rewards_over_the_temperature():
