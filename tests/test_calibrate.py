@@ -106,4 +106,6 @@ def test_ablation_table_shows_each_switch_against_its_reference(tmp_path):
     assert "| 50 / 59 / 60 | 0 |" in table[2]
     # median 545 is +495 on the reference's 50; the capped reset is counted
     assert table[3].startswith("| reset_face_0 |") and "545 (+495)" in table[3]
-    assert table[3].endswith("/ 1000 | 1 |")
+    assert "/ 1000 | 1 |" in table[3]
+    # each seed's mean return, and the commit the cells were run at
+    assert "| 100 (+0) | 100 |" in table[3] and table[3].endswith(f"| {cell(1, [])['commit']} |")

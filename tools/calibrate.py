@@ -373,8 +373,10 @@ def ablation_table(folder: str) -> str:
             rows.append(r)
             if what == "all_on":
                 ref[(group, r["setting"], r["tyre"], r["radius"])] = r
+    # the per-seed returns show whether a change is larger than the seed-to-seed spread
     head = ("| switched off | setting | seeds x episodes | collision share | mean return "
-            "| mean speed (m/s) | reset steps median / p95 / max | capped resets |")
+            "| mean return per seed | mean speed (m/s) | reset steps median / p95 / max "
+            "| capped resets | commit |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in sorted(rows, key=lambda r: (r["group"], r["what"] != "all_on", r["what"],
                                          r["setting"], r["tyre"])):
@@ -388,9 +390,12 @@ def ablation_table(folder: str) -> str:
             f"| {r['what'] if r['what'] != 'all_on' else 'nothing (reference)'} "
             f"| {r['setting']} {r['tyre']} | {len(r['seeds'])} x "
             f"{r['episodes'] // max(len(r['seeds']), 1)} | {d('collision_share', '.0%')} "
-            f"| {d('mean_return', '.0f')} | {d('mean_speed', '.2f')} "
+            f"| {d('mean_return', '.0f')} "
+            f"| {' / '.join(format(x['mean_return'], '.0f') for x in r['per_seed'])} "
+            f"| {d('mean_speed', '.2f')} "
             f"| {d('reset_median', '.0f')} / {d('reset_p95', '.0f')} / "
-            f"{int(r['resets'].max()) if len(r['resets']) else 0} | {r['reset_capped']} |")
+            f"{int(r['resets'].max()) if len(r['resets']) else 0} | {r['reset_capped']} "
+            f"| {', '.join(r['commits'])} |")
     return "\n".join(lines)
 
 
