@@ -117,6 +117,15 @@ class EmulatedCar:
         with self.lock:
             return self.sim.state[3]
 
+    def wait_still(self, tol: float = 0.06, timeout: float = 3.0) -> float:
+        """Wait until |speed| < tol or timeout s pass; returns the speed then. The physics
+        thread does not catch up when it falls behind (a loaded machine), so a test that asks
+        whether the car stopped waits on the car, not on a fixed time."""
+        deadline = time.monotonic() + timeout
+        while abs(v := self.speed) >= tol and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return v
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)

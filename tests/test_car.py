@@ -141,8 +141,7 @@ def test_hold_brakes_to_a_standstill_and_resume_reads_afresh(rig):
             break
     assert emu.car.speed > 1.0
     car.hold()
-    time.sleep(0.5)
-    assert emu.car.speed == pytest.approx(0.0, abs=0.01) and not emu.car.timed_out
+    assert emu.car.wait_still(0.01) == pytest.approx(0.0, abs=0.01) and not emu.car.timed_out
     r = car.resume()
     assert r.speed == 0.0
     assert car.step(1.0, 0.0).speed >= 0.0 and emu.vesc.commands({"SET_RPM"})[-1][2] == 4614
@@ -210,8 +209,7 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
         time.sleep(0.05)  # let the emulator log what arrived
         brakes = brakes_after(emu, t)
         assert brakes and brakes[0] - t < took + 0.05
-        time.sleep(0.3)
-        assert emu.car.speed == pytest.approx(0.0, abs=0.05)  # stopped, not coasting
+        assert emu.car.wait_still(0.05) == pytest.approx(0.0, abs=0.05)  # stopped, not coasting
         with pytest.raises(CarFault):  # and it stays stopped
             car.step(1.0, 0.0)
     finally:
@@ -351,9 +349,9 @@ def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
             assert brakes[0] - t < 2 * PERIOD
         else:
             assert "the learner crashed" in err and proc.returncode == 1  # atexit stopped it
-        time.sleep(0.2)
+        time.sleep(0.2)  # let the emulator log what arrived
         assert emu.vesc.commands()[-1][1] == "SET_CURRENT_BRAKE"
-        assert abs(emu.car.speed) < 0.06
+        assert abs(emu.car.wait_still(0.06)) < 0.06
     finally:
         emu.close()
 

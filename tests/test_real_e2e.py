@@ -221,12 +221,7 @@ def test_deadman_release_and_takeover_end_episodes_truncated_and_are_logged(emu,
 
     def release():
         t = emu.gamepad.release(DEADMAN)
-        # Braked to a standstill: the emulator's physics thread runs slower than real time on a
-        # loaded machine (it does not catch up), so wait on the car, not on a fixed time.
-        deadline = time.monotonic() + 3.0
-        while abs(emu.car.speed) >= 0.06:
-            assert time.monotonic() < deadline, f"still rolling at {emu.car.speed:.3f} m/s"
-            time.sleep(0.02)
+        assert abs(emu.car.wait_still(0.06)) < 0.06  # braked to a standstill
         time.sleep(0.2)
         assert abs(emu.car.speed) < 0.06  # and held still while the deadman is up
         return t
