@@ -432,6 +432,37 @@ def test_a_predicted_crash_lasts_for_the_rest_of_the_horizon():
     assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(3.0 - 9 * 6.0 - 10.0)
 
 
+def test_terminal_cost_of_a_rollout_that_changes_its_contact_at_the_last_step():
+    # straight on at 3 m/s (CG at -0.07 ... 0.20 m): the terminal cost is lethal when the last
+    # state is in collision, whatever the step before it. The rear circle (-0.2825 ... -0.0125
+    # m) in a wall at -0.3..-0.025 m for steps 1-9, out of it at step 10: 9 x -6 + 3, and the
+    # terminal pose (CG at 0.80 m) is free
+    p = painted(stripes=[(-0.3, -0.025)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(-51.0)
+    # the front circle (0.1425 ... 0.4125 m) in a wall at 0.4..0.425 m at step 10 only: a crash
+    # at the last step, and a lethal end although the terminal pose is beyond the wall
+    p = painted(stripes=[(0.4, 0.425)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(9 * 3.0 - 6.0 - 10.0)
+
+
+def test_each_sample_is_stopped_or_crashes_on_its_own():
+    # three plans in one call, at rest with the front circle (0.1125 m) in a wall at
+    # 0.1..0.125 m, said to be ahead (contact +1), 50 ms steps: plan 0 drives on into it
+    # (stopped there from step 1), plan 1 stands still in it (not moving toward it: in contact,
+    # not stopped), plan 2 reverses out of it (clear from step 2) and its rear circle hits a
+    # wall at -0.475..-0.45 m at step 6 (-0.4597 m): a crash. Each plan's reward is the one it
+    # gets alone; standing still in the wall: 10 x -(w_stuck + w_clear) - w_terminal
+    p = painted(MPPIConfig(num_samples=3), stripes=[(0.1, 0.125), (-0.475, -0.45)])
+    act = np.concatenate([hold(1.0), hold(0.0), hold(-1.0)], axis=2)
+    together = p.rollout_reward(act, 0.0, 0.0, 0.05, contact=1)
+    alone = [p.rollout_reward(act[:, :, k:k + 1], 0.0, 0.0, 0.05, contact=1)[0] for k in range(3)]
+    assert together == pytest.approx(alone)
+    assert together[1] == pytest.approx(-40.0)
+    # the crash is one: without the second wall plan 2 is clear from step 2 on
+    p = painted(stripes=[(0.1, 0.125)])
+    assert p.rollout_reward(hold(-1.0), 0.0, 0.0, 0.05, contact=1)[0] > together[2] + 20.0
+
+
 @pytest.mark.parametrize("speed, stripe, contact, stuck", [
     (1.0, (0.1, 0.125), 1, True),     # the front circle in the wall at step 1 only, driving on
     (1.0, (0.1, 0.125), -1, False),   # the same with the wall said to be behind: it leaves
@@ -471,6 +502,19 @@ def test_reset_mode_terminal_cost_checks_reset_face_ahead_of_the_final_pose():
     # at speed the reach is the larger of the two: 3 m/s x 0.2 s = 0.6 m beyond 0.3 m
     p = painted(MPPIConfig(num_samples=1, reset_face=0.3), stripes=[(0.575, 0.6)])
     assert p.rollout_reward(hold(3.0), 3.0, 0.0, 0.01, reset_mode=True)[0] == pytest.approx(20.0)
+
+
+def test_a_reversing_plan_looks_behind_it_without_reset_face():
+    # reversing at 1 m/s in 50 ms steps: the last CG at -0.60 m, 0.2 s on (lookahead) at
+    # -1 m/s is 0.2 m behind it, the terminal rear circle at -1.0125 m, in a wall at
+    # -1.025..-1.0 m that the rollout itself never reaches (rear circle >= -0.8125 m)
+    for face, reset_mode in ((0.0, True), (0.0, False), (0.6, False)):
+        p = painted(MPPIConfig(num_samples=1, reset_face=face), stripes=[(-1.025, -1.0)])
+        r = p.rollout_reward(hold(-1.0), -1.0, 0.0, 0.05, reset_mode=reset_mode)[0]
+        assert r == pytest.approx(-10.0 - 10.0), (face, reset_mode)
+    # reset_face on: the terminal pose is 0.6 m ahead of the last one instead, and free
+    p = painted(stripes=[(-1.025, -1.0)])
+    assert p.rollout_reward(hold(-1.0), -1.0, 0.0, 0.05, reset_mode=True)[0] == pytest.approx(-10.0)
 
 
 def test_reset_mode_plans_with_the_friction_limit():
