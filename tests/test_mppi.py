@@ -686,6 +686,49 @@ def test_face_blocked_is_set_only_when_every_plan_ends_facing_a_wall():
     assert not p._scratch(10, 64).face_blocked
 
 
+def test_face_blocked_needs_reset_mode_and_reset_face_on():
+    # every terminal pose lethal (the whole map is): blocked in reset mode with reset_face on,
+    # not outside reset mode, not with reset_face 0 (0 = off)
+    acts = np.zeros((10, 2, 4), np.float32)
+    for face, reset_mode, blocked in ((0.6, True, True), (0.6, False, False),
+                                      (0.0, True, False), (0.0, False, False)):
+        p = painted(MPPIConfig(num_samples=4, reset_face=face), level=1.0)
+        p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=reset_mode)
+        assert p._scratch(10, 4).face_blocked is blocked, (face, reset_mode)
+
+
+BOXED_IN = np.full(1081, 0.03)  # a return 30 mm away on every beam: no plan gets out
+
+
+def test_reset_mode_looks_further_from_the_hits_of_this_solve():
+    # the re-plan at reset_dt_far reads the hits that rollout_reward left in the planner's
+    # scratch: those of this solve, not a stale value there. reset_face 0: no face check
+    p = MPPI(MPPIConfig(num_samples=8, reset_face=0.0), seed=0)
+    spy = Spy(p)
+    p._scratch(10, 8).hit[:] = False  # as an earlier solve in open space left it
+    p.solve(BOXED_IN, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    # in a contact that some plans leave, after a solve where every plan was hit: no re-plan
+    p = MPPI(MPPIConfig(num_samples=8, reset_face=0.0), seed=0)
+    spy = Spy(p)
+    p._scratch(10, 8).hit[:] = True
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1)]
+    assert not p._scratch(10, 8).hit.all() and p._scratch(10, 8).hit.any()
+
+
+def test_solve_takes_the_contact_with_the_planner_lidar_position():
+    # LiDAR at the CG: the capsule reaches 0.2125 + 0.205 m ahead of it, and a return at
+    # 0.41 m is a contact ahead; with the LiDAR 0.2 m ahead of the CG the capsule reaches
+    # 0.2175 m, and a return at 0.25 m (a contact at the default 0.10 m) is clear of it
+    for lidar_x, x, expected in ((0.0, 0.41, (0.05, True, 1)), (0.10, 0.41, (0.01, False, 0)),
+                                 (0.2, 0.25, (0.01, False, 0)), (0.10, 0.25, (0.05, True, 1))):
+        p = MPPI(MPPIConfig(num_samples=8, lidar_x=lidar_x), seed=0)
+        spy = Spy(p)
+        p.solve(scan_of_points([(x, 0.0)]), 0.0, 0.0)
+        assert spy.calls[0] == expected, (lidar_x, x)
+
+
 def test_update_is_the_softmax_of_the_rewards_over_the_temperature():
     # Eq. (4): the new sequence is sum_k w_k actions_k, w = softmax(R / lambda); the first step
     # is returned, the rest shifted by one (the last repeated) is the next warm start
