@@ -482,6 +482,36 @@ def test_step_info_names_the_base_actions_of_both_states_and_the_tick_log_gets_e
         env.step(np.zeros(3))
 
 
+def test_an_unseeded_first_reset_draws_the_run_seed_from_the_env_rng():
+    # the first reset without a seed draws the run's seed from env.np_random, a non-negative
+    # 31-bit int, and hands it to the base policy and the car; the tick log records it
+    def unseeded_start(k):
+        car = ScriptedCar(reading(0.5), [])
+        started = []
+        car.start = lambda seed: started.append(seed) or car.start_reading
+        env = scripted_env(car)
+        env.np_random = np.random.default_rng(k)  # the env's rng in a known state
+        log = env.tick_log = TickRecorder()
+        env.reset()
+        seeds = env.base_policy.seeds
+        assert len(seeds) == 1 and type(seeds[0]) is int and 0 <= seeds[0] < 2**31
+        assert started == seeds and log.events[0] == ("episode_start", {
+            "reset_steps": 0, "reset_timeout": False, "seed": seeds[0]})
+        return seeds[0]
+
+    seeds = [unseeded_start(k) for k in range(20)]
+    assert len(set(seeds)) == 20 and max(seeds) > 2**30  # spread over the 31 bits
+    assert unseeded_start(3) == seeds[3]  # the same rng state, the same seed
+    # gymnasium's contract: reset(seed) seeds env.np_random
+    draws = []
+    for _ in range(2):
+        env = scripted_env(ScriptedCar(reading(0.5), []))
+        env.reset(seed=7)
+        assert env.np_random_seed == 7
+        draws.append(env.np_random.integers(2**31, size=4))
+    assert np.array_equal(draws[0], draws[1])
+
+
 def test_close_without_a_tick_log_closes_the_car():
     car = ScriptedCar(reading(0.5), [])
     closed = []
