@@ -432,6 +432,37 @@ def test_a_predicted_crash_lasts_for_the_rest_of_the_horizon():
     assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(3.0 - 9 * 6.0 - 10.0)
 
 
+def test_terminal_cost_of_a_rollout_that_changes_its_contact_at_the_last_step():
+    # straight on at 3 m/s (CG at -0.07 ... 0.20 m): the terminal cost is lethal when the last
+    # state is in collision, whatever the step before it. The rear circle (-0.2825 ... -0.0125
+    # m) in a wall at -0.3..-0.025 m for steps 1-9, out of it at step 10: 9 x -6 + 3, and the
+    # terminal pose (CG at 0.80 m) is free
+    p = painted(stripes=[(-0.3, -0.025)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(-51.0)
+    # the front circle (0.1425 ... 0.4125 m) in a wall at 0.4..0.425 m at step 10 only: a crash
+    # at the last step, and a lethal end although the terminal pose is beyond the wall
+    p = painted(stripes=[(0.4, 0.425)])
+    assert p.rollout_reward(hold(3.0), 3.0, 0.0)[0] == pytest.approx(9 * 3.0 - 6.0 - 10.0)
+
+
+def test_each_sample_is_stopped_or_crashes_on_its_own():
+    # three plans in one call, at rest with the front circle (0.1125 m) in a wall at
+    # 0.1..0.125 m, said to be ahead (contact +1), 50 ms steps: plan 0 drives on into it
+    # (stopped there from step 1), plan 1 stands still in it (not moving toward it: in contact,
+    # not stopped), plan 2 reverses out of it (clear from step 2) and its rear circle hits a
+    # wall at -0.475..-0.45 m at step 6 (-0.4597 m): a crash. Each plan's reward is the one it
+    # gets alone; standing still in the wall: 10 x -(w_stuck + w_clear) - w_terminal
+    p = painted(MPPIConfig(num_samples=3), stripes=[(0.1, 0.125), (-0.475, -0.45)])
+    act = np.concatenate([hold(1.0), hold(0.0), hold(-1.0)], axis=2)
+    together = p.rollout_reward(act, 0.0, 0.0, 0.05, contact=1)
+    alone = [p.rollout_reward(act[:, :, k:k + 1], 0.0, 0.0, 0.05, contact=1)[0] for k in range(3)]
+    assert together == pytest.approx(alone)
+    assert together[1] == pytest.approx(-40.0)
+    # the crash is one: without the second wall plan 2 is clear from step 2 on
+    p = painted(stripes=[(0.1, 0.125)])
+    assert p.rollout_reward(hold(-1.0), 0.0, 0.0, 0.05, contact=1)[0] > together[2] + 20.0
+
+
 @pytest.mark.parametrize("speed, stripe, contact, stuck", [
     (1.0, (0.1, 0.125), 1, True),     # the front circle in the wall at step 1 only, driving on
     (1.0, (0.1, 0.125), -1, False),   # the same with the wall said to be behind: it leaves
@@ -471,6 +502,19 @@ def test_reset_mode_terminal_cost_checks_reset_face_ahead_of_the_final_pose():
     # at speed the reach is the larger of the two: 3 m/s x 0.2 s = 0.6 m beyond 0.3 m
     p = painted(MPPIConfig(num_samples=1, reset_face=0.3), stripes=[(0.575, 0.6)])
     assert p.rollout_reward(hold(3.0), 3.0, 0.0, 0.01, reset_mode=True)[0] == pytest.approx(20.0)
+
+
+def test_a_reversing_plan_looks_behind_it_without_reset_face():
+    # reversing at 1 m/s in 50 ms steps: the last CG at -0.60 m, 0.2 s on (lookahead) at
+    # -1 m/s is 0.2 m behind it, the terminal rear circle at -1.0125 m, in a wall at
+    # -1.025..-1.0 m that the rollout itself never reaches (rear circle >= -0.8125 m)
+    for face, reset_mode in ((0.0, True), (0.0, False), (0.6, False)):
+        p = painted(MPPIConfig(num_samples=1, reset_face=face), stripes=[(-1.025, -1.0)])
+        r = p.rollout_reward(hold(-1.0), -1.0, 0.0, 0.05, reset_mode=reset_mode)[0]
+        assert r == pytest.approx(-10.0 - 10.0), (face, reset_mode)
+    # reset_face on: the terminal pose is 0.6 m ahead of the last one instead, and free
+    p = painted(stripes=[(-1.025, -1.0)])
+    assert p.rollout_reward(hold(-1.0), -1.0, 0.0, 0.05, reset_mode=True)[0] == pytest.approx(-10.0)
 
 
 def test_reset_mode_plans_with_the_friction_limit():
@@ -640,6 +684,49 @@ def test_face_blocked_is_set_only_when_every_plan_ends_facing_a_wall():
     acts[:, 0, 7] = 0.0
     p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=False)  # not a reset: no face check
     assert not p._scratch(10, 64).face_blocked
+
+
+def test_face_blocked_needs_reset_mode_and_reset_face_on():
+    # every terminal pose lethal (the whole map is): blocked in reset mode with reset_face on,
+    # not outside reset mode, not with reset_face 0 (0 = off)
+    acts = np.zeros((10, 2, 4), np.float32)
+    for face, reset_mode, blocked in ((0.6, True, True), (0.6, False, False),
+                                      (0.0, True, False), (0.0, False, False)):
+        p = painted(MPPIConfig(num_samples=4, reset_face=face), level=1.0)
+        p.rollout_reward(acts, 0.0, 0.0, 0.05, reset_mode=reset_mode)
+        assert p._scratch(10, 4).face_blocked is blocked, (face, reset_mode)
+
+
+BOXED_IN = np.full(1081, 0.03)  # a return 30 mm away on every beam: no plan gets out
+
+
+def test_reset_mode_looks_further_from_the_hits_of_this_solve():
+    # the re-plan at reset_dt_far reads the hits that rollout_reward left in the planner's
+    # scratch: those of this solve, not a stale value there. reset_face 0: no face check
+    p = MPPI(MPPIConfig(num_samples=8, reset_face=0.0), seed=0)
+    spy = Spy(p)
+    p._scratch(10, 8).hit[:] = False  # as an earlier solve in open space left it
+    p.solve(BOXED_IN, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    # in a contact that some plans leave, after a solve where every plan was hit: no re-plan
+    p = MPPI(MPPIConfig(num_samples=8, reset_face=0.0), seed=0)
+    spy = Spy(p)
+    p._scratch(10, 8).hit[:] = True
+    p.solve(FRONT_CONTACT, 0.0, 0.0)
+    assert spy.calls == [(0.05, True, 1)]
+    assert not p._scratch(10, 8).hit.all() and p._scratch(10, 8).hit.any()
+
+
+def test_solve_takes_the_contact_with_the_planner_lidar_position():
+    # LiDAR at the CG: the capsule reaches 0.2125 + 0.205 m ahead of it, and a return at
+    # 0.41 m is a contact ahead; with the LiDAR 0.2 m ahead of the CG the capsule reaches
+    # 0.2175 m, and a return at 0.25 m (a contact at the default 0.10 m) is clear of it
+    for lidar_x, x, expected in ((0.0, 0.41, (0.05, True, 1)), (0.10, 0.41, (0.01, False, 0)),
+                                 (0.2, 0.25, (0.01, False, 0)), (0.10, 0.25, (0.05, True, 1))):
+        p = MPPI(MPPIConfig(num_samples=8, lidar_x=lidar_x), seed=0)
+        spy = Spy(p)
+        p.solve(scan_of_points([(x, 0.0)]), 0.0, 0.0)
+        assert spy.calls[0] == expected, (lidar_x, x)
 
 
 def test_update_is_the_softmax_of_the_rewards_over_the_temperature():
