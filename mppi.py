@@ -10,6 +10,15 @@ predicted states live in that frame too.
 
 Pieces, top to bottom: the LiDAR geometry, the collision indicator, the cost map, the kinematic
 bicycle model, the sampler and update, and the baseline script. numpy only.
+
+The paper's: the kinematic bicycle model, T = 10 steps of 10 ms, the reward of Eq. (2), the
+update of Eq. (4) at temperature 0.001 (base / reset) or 0.1 (baseline). Added, each a field of
+MPPIConfig, each kept because switching it off on the calibrated arena measurably hurt (the
+README's MPPI section and docs/calibration.md give the figures):
+  cost terms   w_clear (near walls), w_stuck (per step in collision), w_terminal at lookahead
+  reset mode   reset_dt (longer steps), reset_dt_far (longer still when no plan gets out or
+               none ends facing open space), reset_face, contact_rule, reset_hold,
+               reset_until_restartable, reset_lateral_accel (friction limit)
 """
 
 import math
