@@ -17,7 +17,7 @@ MPPIConfig, each kept because switching it off on the calibrated arena measurabl
 README's MPPI section and docs/calibration.md give the figures):
   cost terms   w_clear (near walls), w_stuck (per step in collision), w_terminal at lookahead
   reset mode   reset_dt (longer steps), reset_dt_far (longer still when no plan gets out or
-               none ends facing open space), reset_face, contact_rule, reset_hold,
+               none ends facing open space), reset_face, reset_hold,
                reset_until_restartable, reset_lateral_accel (friction limit)
 """
 
@@ -85,7 +85,8 @@ class MPPIConfig:
     and the car parked in the margin for good (the 1000-step resets of the sim-to-real gap
     runs). Only then, not for every reset-mode solve: with the longer step always, plans
     that start in contact pushed on through the wall and stalled resets on the emulated car
-    (see the contact rule in rollout_reward). Stopped nose to the wall, clear of it but
+    (before the face re-plan, and with a rule since removed that kept such plans in the
+    contact: measured no help at commit eba4663). Stopped nose to the wall, clear of it but
     closer than reset_face, no plan of 10 x 50 ms could back far enough to face open space:
     all paid the same terminal cost, the mean command dithered at +-0.2 m/s and the reset
     ran to its cap (4 of 1800 resets after random crashes at 3.0 m, commit 48a4347)"""
@@ -97,9 +98,6 @@ class MPPIConfig:
     reset_face: float = 0.6
     """m ahead of the final pose that the terminal cost checks in reset mode: the recovery
     ends facing open space instead of reversing blind into the wall behind (0 = off)"""
-    contact_rule: bool = True
-    """in reset mode, a rollout still in the contact it started in cannot move toward it
-    (see rollout_reward)"""
     reset_hold: int = 10
     """solves that reset mode lasts after the last collision (hysteresis)"""
     reset_until_restartable: bool = True
@@ -193,13 +191,6 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
     Only the scan is used, so the real car runs the same function; MPPI's cost map tests
     predicted states against the same capsule."""
     return capsule_returns(scan, margin, length, width, lidar_x).size > 0
-
-
-def contact_side(inside_x: np.ndarray) -> int:
-    """Where the returns inside the capsule (capsule_returns) lie along the car: +1 all ahead
-    of the centre of gravity, -1 all behind it, 0 both or none."""
-    ahead, behind = bool((inside_x > 0).any()), bool((inside_x < 0).any())
-    return int(ahead) - int(behind) if ahead != behind else 0
 
 
 class CostMap:
@@ -395,7 +386,6 @@ class MPPI:
                 state=np.empty((T, 2, K), f32),
                 step=np.empty((T, 2, K), f32), weighted=np.empty((T, 2, K), f32),
                 hit=np.empty((T, K), bool),
-                toward=np.empty((T, K), bool),
                 **{name: np.empty((T, K), f32) for name in (
                     "tan", "turn", "yaw", "cos", "sin", "cos_b", "sin_b", "cos_h",
                     "sin_h", "r", "tmp")})
@@ -477,8 +467,7 @@ class MPPI:
         return Rollout(xs, ys, yaws, vs, cos_y, sin_y, cos_h, sin_h, tan_d)
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
-                       dt: float | None = None, reset_mode: bool = False,
-                       contact: int = 0) -> np.ndarray:
+                       dt: float | None = None, reset_mode: bool = False) -> np.ndarray:
         """Predicted cumulative reward of each of the K action sequences, given as (T, 2, K)
         (step, [speed, steering], sample), on the current cost map. Per predicted step, with
         I the footprint capsule touching a lethal cell:
@@ -501,17 +490,6 @@ class MPPI:
         level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
         hit = np.greater_equal(level, 1.0, out=b.hit)
         if hit.any():  # (most solves in open space have no hit at all)
-            # the wall stops the car: while a rollout is still in the contact it started in (ahead:
-            # contact = +1, behind: -1), moving toward it keeps it there for the rest of the
-            # horizon (the model alone would let it drive through the wall and out the far side)
-            if contact:
-                toward = np.greater(vs * f32(contact), 0.0, out=b.toward)
-                start = hit[0].copy()
-                for t in range(T):
-                    start &= hit[t]
-                    stop = start & toward[t]
-                    if stop.any():
-                        hit[t:] |= stop
             # once clear, a new hit is a crash that lasts for the rest of the horizon
             clear = ~hit[0]
             for t in range(1, T):
@@ -550,8 +528,6 @@ class MPPI:
         self.costmap.build(scan)
         # in collision now: the reset policy plans over a longer step to see its way out
         inside = capsule_returns(scan, c.collision_margin, c.length, c.width, c.lidar_x)
-        # in collision: where the wall is (see rollout_reward)
-        contact = contact_side(inside) if c.contact_rule else 0
         self.since_collision = 0 if inside.size else self.since_collision + 1
         reset_mode = (self.since_collision < c.reset_hold
                       or (self.recovering and c.reset_until_restartable))
@@ -575,11 +551,10 @@ class MPPI:
         np.maximum(actions, self.low32, out=actions)
         np.minimum(actions, self.high32, out=actions)
         reward = self.rollout_reward(actions, speed, steering,
-                                     c.reset_dt if reset_mode else c.dt, reset_mode, contact)
+                                     c.reset_dt if reset_mode else c.dt, reset_mode)
         # no plan gets out, or none ends facing open space: look further
         if reset_mode and c.reset_dt_far > 0 and (b.hit.all() or b.face_blocked):
-            reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode,
-                                         contact)
+            reward = self.rollout_reward(actions, speed, steering, c.reset_dt_far, reset_mode)
         # Eq. (4) solved by importance weighting: w ~ exp(R / lambda)
         # (exponents below -60 clamped: their weights stay ~1e-26, and exp is slow on the
         # way to underflow)

@@ -90,7 +90,8 @@ def test_bad_override_is_one_clear_line(capsys):
     with pytest.raises(SystemExit):
         calibrate.parse(["--mppi", "w_clear=abc"])
     assert "is not a float" in capsys.readouterr().err
-    assert calibrate.parse(["--mppi", "contact_rule=false"]).mppi == {"contact_rule": False}
+    assert calibrate.parse(["--mppi", "reset_until_restartable=false"]).mppi == {
+        "reset_until_restartable": False}
 
 
 def test_ablation_table_shows_each_switch_against_its_reference(tmp_path):

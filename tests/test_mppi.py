@@ -9,7 +9,7 @@ import pytest
 import envs
 import mppi
 from mppi import (MPPI, SCAN_ANGLES, CostMap, MPPIConfig, collision_indicator,
-                  capsule_returns, contact_side, footprint_circles)
+                  capsule_returns, footprint_circles)
 
 
 def scan_of_points(points):
@@ -51,30 +51,6 @@ def test_collision_indicator_on_known_scans():
     assert not collision_indicator(bad)
     with pytest.raises(ValueError, match="1081"):
         collision_indicator(np.ones(10))
-
-
-def test_contact_side_on_known_scans():
-    # LiDAR 0.10 m ahead of the CG: x = 0.31 is ahead of it, x = -0.15 (beside it) behind
-    assert contact_side(capsule_returns(scan_of_points([(0.1125 + 0.20, 0.0)]))) == 1
-    assert contact_side(capsule_returns(scan_of_points([(-0.15, 0.18)]))) == -1
-    both = scan_of_points([(0.1125 + 0.20, 0.0), (-0.15, 0.18)])
-    assert contact_side(capsule_returns(both)) == 0
-    assert contact_side(capsule_returns(scan_of_points([(1.0, 0.0)]))) == 0  # no contact
-
-
-def test_a_rollout_cannot_drive_through_the_contact_it_starts_in():
-    p = MPPI(MPPIConfig(num_samples=2), seed=0)
-    scan = scan_of_points([(0.1125 + 0.19, 0.0)])  # a post touching the front circle
-    p.costmap.build(scan)
-    assert contact_side(capsule_returns(scan)) == 1
-    act = np.zeros((10, 2, 2), np.float32)
-    act[:, 0, 0], act[:, 0, 1] = 3.0, -1.0  # ahead past the post (in the model) / reverse
-    act[:, 1, 0] = 0.4189
-    free = p.rollout_reward(act, 0.0, 0.0, 0.1, reset_mode=True, contact=0)
-    blocked = p.rollout_reward(act, 0.0, 0.0, 0.1, reset_mode=True, contact=1)
-    assert blocked[1] == pytest.approx(free[1])   # reversing away: unchanged
-    assert blocked[0] < free[0]                   # ahead: it stays in the wall
-    assert blocked[1] > blocked[0]
 
 
 def test_cost_map_levels_against_hand_computed_values():
@@ -447,36 +423,32 @@ def test_terminal_cost_of_a_rollout_that_changes_its_contact_at_the_last_step():
 
 def test_each_sample_is_stopped_or_crashes_on_its_own():
     # three plans in one call, at rest with the front circle (0.1125 m) in a wall at
-    # 0.1..0.125 m, said to be ahead (contact +1), 50 ms steps: plan 0 drives on into it
-    # (stopped there from step 1), plan 1 stands still in it (not moving toward it: in contact,
-    # not stopped), plan 2 reverses out of it (clear from step 2) and its rear circle hits a
+    # 0.1..0.125 m, 50 ms steps: plan 0 drives on through it (in the model), plan 1 stands
+    # still in it, plan 2 reverses out of it (clear from step 2) and its rear circle hits a
     # wall at -0.475..-0.45 m at step 6 (-0.4597 m): a crash. Each plan's reward is the one it
     # gets alone; standing still in the wall: 10 x -(w_stuck + w_clear) - w_terminal
     p = painted(MPPIConfig(num_samples=3), stripes=[(0.1, 0.125), (-0.475, -0.45)])
     act = np.concatenate([hold(1.0), hold(0.0), hold(-1.0)], axis=2)
-    together = p.rollout_reward(act, 0.0, 0.0, 0.05, contact=1)
-    alone = [p.rollout_reward(act[:, :, k:k + 1], 0.0, 0.0, 0.05, contact=1)[0] for k in range(3)]
+    together = p.rollout_reward(act, 0.0, 0.0, 0.05)
+    alone = [p.rollout_reward(act[:, :, k:k + 1], 0.0, 0.0, 0.05)[0] for k in range(3)]
     assert together == pytest.approx(alone)
     assert together[1] == pytest.approx(-40.0)
     # the crash is one: without the second wall plan 2 is clear from step 2 on
     p = painted(stripes=[(0.1, 0.125)])
-    assert p.rollout_reward(hold(-1.0), 0.0, 0.0, 0.05, contact=1)[0] > together[2] + 20.0
+    assert p.rollout_reward(hold(-1.0), 0.0, 0.0, 0.05)[0] > together[2] + 20.0
 
 
-@pytest.mark.parametrize("speed, stripe, contact, stuck", [
-    (1.0, (0.1, 0.125), 1, True),     # the front circle in the wall at step 1 only, driving on
-    (1.0, (0.1, 0.125), -1, False),   # the same with the wall said to be behind: it leaves
-    (1.0, (0.1, 0.125), 0, False),    # no contact rule
-    (-1.0, (-0.35, -0.3), -1, True),  # the rear circle in the wall, reversing into it
-    (-1.0, (-0.35, -0.3), 1, False)])
-def test_contact_rule_on_a_hand_painted_wall(speed, stripe, contact, stuck):
-    # at 1 m/s the CG goes -0.09 ... 0.0 m: a rollout that starts in the contact and moves
-    # toward it stays there: 10 steps of -(w_c |v| + w_stuck) - w_clear and a lethal end;
-    # otherwise it is clear after the contact (1 to 3 steps of -4, then w_v v)
+@pytest.mark.parametrize("speed, stripe", [
+    (1.0, (0.1, 0.125)),     # the front circle in the wall at step 1 only, driving on
+    (-1.0, (-0.35, -0.3))])  # the rear circle in the wall, reversing into it
+def test_a_rollout_that_starts_in_a_contact_is_clear_once_its_footprint_leaves_it(speed, stripe):
+    # at 1 m/s the CG goes -0.09 ... 0.0 m: a contact the rollout starts in is not a crash, so
+    # it is clear once the footprint has left the wall (1 to 3 steps of -(w_c |v| + w_stuck) -
+    # w_clear = -4, then w_v v), also when it moves toward the wall (the model drives through)
     p = painted(stripes=[stripe])
-    r = p.rollout_reward(hold(speed), speed, 0.0, 0.01, reset_mode=False, contact=contact)[0]
+    r = p.rollout_reward(hold(speed), speed, 0.0, 0.01, reset_mode=False)[0]
     steps_in = 1 if speed > 0 else 3  # the rear circle at -0.3225, -0.3325, -0.3425 m
-    assert r == pytest.approx(-50.0 if stuck else -4.0 * steps_in + speed * (10 - steps_in))
+    assert r == pytest.approx(-4.0 * steps_in + speed * (10 - steps_in))
 
 
 def test_terminal_cost_looks_lookahead_seconds_ahead_at_the_last_speed():
@@ -559,7 +531,7 @@ def test_friction_limit_at_low_speed_and_on_both_sides():
 
 # ------------------------------------------------------- solve: the reset rules and the update
 class Spy:
-    """Records what solve asks rollout_reward for (dt, reset_mode, contact) and the actions;
+    """Records what solve asks rollout_reward for (dt, reset_mode) and the actions;
     answers the real rewards, or ``answer(call number, actions)`` where given."""
 
     def __init__(self, planner, answer=None, all_hit=False, face_blocked=None):
@@ -568,10 +540,10 @@ class Spy:
         self.real, self.p = planner.rollout_reward, planner
         planner.rollout_reward = self
 
-    def __call__(self, actions, speed, steering, dt=None, reset_mode=False, contact=0):
-        self.calls.append((dt, reset_mode, contact))
+    def __call__(self, actions, speed, steering, dt=None, reset_mode=False):
+        self.calls.append((dt, reset_mode))
         self.actions.append(actions.copy())
-        r = self.real(actions, speed, steering, dt, reset_mode, contact)
+        r = self.real(actions, speed, steering, dt, reset_mode)
         if self.all_hit:  # as if no sampled plan left the collision
             self.p._scratch(*actions.shape[::2]).hit[:] = True
         if self.face_blocked is not None:  # as if every (or some) plan ended facing a wall
@@ -588,19 +560,19 @@ REAR_CONTACT = scan_of_points([(-0.15, 0.18)])          # a return beside the re
 OPEN = np.full(1081, np.nan)
 
 
-def test_reset_mode_in_a_contact_plans_longer_steps_with_the_contact_side():
+def test_reset_mode_in_a_contact_plans_longer_steps():
     p = MPPI(MPPIConfig(num_samples=8), seed=0)
     spy = Spy(p)
     p.solve(OPEN, 1.0, 0.0)
-    assert spy.take() == [(0.01, False, 0)]  # normal mode: dt 10 ms
+    assert spy.take() == [(0.01, False)]  # normal mode: dt 10 ms
     p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.take()[0] == (0.05, True, 1)  # reset_dt, and the wall is ahead
+    assert spy.take()[0] == (0.05, True)  # reset_dt, the wall ahead
     p.solve(REAR_CONTACT, 0.0, 0.0)
-    assert spy.take()[0] == (0.05, True, -1)
-    p = MPPI(MPPIConfig(num_samples=8, contact_rule=False, reset_dt=0.03), seed=0)
+    assert spy.take()[0] == (0.05, True)  # and behind
+    p = MPPI(MPPIConfig(num_samples=8, reset_dt=0.03), seed=0)
     spy = Spy(p)
     p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.take()[0] == (0.03, True, 0)  # no contact rule
+    assert spy.take()[0] == (0.03, True)  # the configured reset_dt
 
 
 @pytest.mark.parametrize("hold_solves", [10, 3])
@@ -628,15 +600,15 @@ def test_reset_mode_while_the_env_reset_is_not_restartable():
     spy = Spy(p)
     p.recovering = True
     p.solve(OPEN, 0.0, 0.0)
-    assert spy.take() == [(0.05, True, 0)]
+    assert spy.take() == [(0.05, True)]
     p.recovering = False
     p.solve(OPEN, 0.0, 0.0)
-    assert spy.take() == [(0.01, False, 0)]
+    assert spy.take() == [(0.01, False)]
     p = MPPI(MPPIConfig(num_samples=8, reset_until_restartable=False), seed=0)
     spy = Spy(p)
     p.recovering = True
     p.solve(OPEN, 0.0, 0.0)
-    assert spy.take() == [(0.01, False, 0)]
+    assert spy.take() == [(0.01, False)]
 
 
 def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
@@ -649,16 +621,16 @@ def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
     p = MPPI(MPPIConfig(num_samples=8), seed=0)
     spy = Spy(p, answer, all_hit=True)
     a = p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    assert spy.calls == [(0.05, True), (0.1, True)]
     assert a == pytest.approx(spy.actions[1][0, :, 3])
     p = MPPI(MPPIConfig(num_samples=8, reset_dt_far=0.0), seed=0)  # 0: never
     spy = Spy(p, answer, all_hit=True)
     a = p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.calls == [(0.05, True, 1)] and a == pytest.approx(spy.actions[0][0, :, 5])
+    assert spy.calls == [(0.05, True)] and a == pytest.approx(spy.actions[0][0, :, 5])
     p = MPPI(MPPIConfig(num_samples=8), seed=0)  # outside reset mode: never
     spy = Spy(p, answer, all_hit=True)
     p.solve(OPEN, 0.0, 0.0)
-    assert spy.calls == [(0.01, False, 0)]
+    assert spy.calls == [(0.01, False)]
     p = MPPI(MPPIConfig(num_samples=8), seed=0)  # some plan gets out: no second look
     spy = Spy(p, answer, face_blocked=False)
     p.solve(FRONT_CONTACT, 0.0, 0.0)
@@ -667,7 +639,7 @@ def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
     p = MPPI(MPPIConfig(num_samples=8), seed=0)
     spy = Spy(p, answer, face_blocked=True)
     a = p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    assert spy.calls == [(0.05, True), (0.1, True)]
     assert a == pytest.approx(spy.actions[1][0, :, 3])
 
 
@@ -707,13 +679,13 @@ def test_reset_mode_looks_further_from_the_hits_of_this_solve():
     spy = Spy(p)
     p._scratch(10, 8).hit[:] = False  # as an earlier solve in open space left it
     p.solve(BOXED_IN, 0.0, 0.0)
-    assert spy.calls == [(0.05, True, 1), (0.1, True, 1)]
+    assert spy.calls == [(0.05, True), (0.1, True)]
     # in a contact that some plans leave, after a solve where every plan was hit: no re-plan
     p = MPPI(MPPIConfig(num_samples=8, reset_face=0.0), seed=0)
     spy = Spy(p)
     p._scratch(10, 8).hit[:] = True
     p.solve(FRONT_CONTACT, 0.0, 0.0)
-    assert spy.calls == [(0.05, True, 1)]
+    assert spy.calls == [(0.05, True)]
     assert not p._scratch(10, 8).hit.all() and p._scratch(10, 8).hit.any()
 
 
@@ -721,8 +693,8 @@ def test_solve_takes_the_contact_with_the_planner_lidar_position():
     # LiDAR at the CG: the capsule reaches 0.2125 + 0.205 m ahead of it, and a return at
     # 0.41 m is a contact ahead; with the LiDAR 0.2 m ahead of the CG the capsule reaches
     # 0.2175 m, and a return at 0.25 m (a contact at the default 0.10 m) is clear of it
-    for lidar_x, x, expected in ((0.0, 0.41, (0.05, True, 1)), (0.10, 0.41, (0.01, False, 0)),
-                                 (0.2, 0.25, (0.01, False, 0)), (0.10, 0.25, (0.05, True, 1))):
+    for lidar_x, x, expected in ((0.0, 0.41, (0.05, True)), (0.10, 0.41, (0.01, False)),
+                                 (0.2, 0.25, (0.01, False)), (0.10, 0.25, (0.05, True))):
         p = MPPI(MPPIConfig(num_samples=8, lidar_x=lidar_x), seed=0)
         spy = Spy(p)
         p.solve(scan_of_points([(x, 0.0)]), 0.0, 0.0)
@@ -784,7 +756,6 @@ def test_capsule_returns_edges_defaults_and_only_the_returns_inside():
     # a return near the car but outside the capsule is not one of its returns
     near = scan_of_points([(0.1125 + 0.19, 0.0), (-0.15, 0.25)])
     assert capsule_returns(near) == pytest.approx([0.1 + 0.1125 + 0.19], abs=1e-9)
-    assert contact_side(capsule_returns(near)) == 1
 
 
 def test_solve_takes_the_contact_from_the_planner_footprint():
@@ -793,11 +764,11 @@ def test_solve_takes_the_contact_from_the_planner_footprint():
     p = MPPI(MPPIConfig(num_samples=8), seed=0)
     spy = Spy(p)
     p.solve(scan_of_points([(0.4, 0.0)]), 0.0, 0.0)
-    assert spy.take() == [(0.01, False, 0)]
+    assert spy.take() == [(0.01, False)]
     p = MPPI(MPPIConfig(num_samples=8, collision_margin=0.15), seed=0)
     spy = Spy(p)
     p.solve(scan_of_points([(0.4, 0.0)]), 0.0, 0.0)
-    assert spy.take()[0] == (0.05, True, 1)
+    assert spy.take()[0] == (0.05, True)
 
 
 def test_terminal_cost_is_read_at_the_last_state_of_a_turning_accelerating_rollout():

@@ -64,7 +64,7 @@ TARGETS = {
     # laps (seconds to minutes each)
     "mppi": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
              [f"mppi.x_{f}__mutmut_*" for f in ("footprint_circles", "capsule_returns",
-                                                 "collision_indicator", "contact_side")]
+                                                 "collision_indicator")]
              + [f"mppi.xǁMPPIǁ{f}__mutmut_*" for f in ("rollout_reward", "solve", "reset")]),
     "mppi_model": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
                    [f"mppi.xǁCostMapǁ{f}__mutmut_*" for f in ("__init__", "build", "_unknown",
