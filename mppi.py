@@ -386,6 +386,7 @@ class MPPI:
                 state=np.empty((T, 2, K), f32),
                 step=np.empty((T, 2, K), f32), weighted=np.empty((T, 2, K), f32),
                 hit=np.empty((T, K), bool),
+                face_blocked=False,  # set by rollout_reward, read by solve's re-plan check
                 **{name: np.empty((T, K), f32) for name in (
                     "tan", "turn", "yaw", "cos", "sin", "cos_b", "sin_b", "cos_h",
                     "sin_h", "r", "tmp")})
