@@ -10,6 +10,7 @@ import pytest
 import envs
 from envs import EnvConfig
 from envs.mdp import SPEED_BOUNDS, downsample_indices
+from mppi import SCAN_ANGLES
 
 
 class StandIn:
@@ -430,10 +431,11 @@ class TickRecorder:
     """Stands in for envs.ticklog.TickLog: keeps what the env hands it."""
 
     def __init__(self):
-        self.ticks, self.events, self.closed = [], [], False
+        self.ticks, self.events, self.closed, self.cars = [], [], False, []
 
     def record(self, phase, reading, collision, sent, arrived, car=None, **tick):
         self.ticks.append((phase, reading.speed, collision, sent, arrived, tick))
+        self.cars.append(car)
 
     def event(self, kind, detail=None):
         self.events.append((kind, detail))
@@ -517,7 +519,7 @@ def test_close_without_a_tick_log_closes_the_car():
     closed = []
     car.close = lambda: closed.append("car")
     env = scripted_env(car)
-    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+    with pytest.raises(RuntimeError, match=r"^call reset\(\) before step\(\)$"):
         env.step(np.zeros(2))
     assert car.commands == []
     env.reset(seed=0)
@@ -538,3 +540,119 @@ def test_defaults_spaces_and_an_out_of_bounds_base_action():
     assert res.action_space.high.dtype == np.float32 and res.action_space.low.dtype == np.float32
     with pytest.raises(ValueError, match="render_mode"):
         envs.ResetFreeEnv(car, EnvConfig(), StandIn(), lambda s: False, render_mode="human")
+
+
+def test_the_tick_log_gets_the_car_the_override_after_a_contact_and_a_nonfinite_action():
+    # the car (the real car's overrun count), the override of a step from a contact and the
+    # learner's NaN, each as the tick log's own argument
+    car = ScriptedCar(reading(0.5, hit=True), [reading(1.0), reading(1.0)])
+    env = scripted_env(car, base=(1.0, 0.1))
+    log = env.tick_log = TickRecorder()
+    env.reset(seed=0)
+    _, _, term, _, info = env.step(np.array([2, 0]))  # from the contact: the base action
+    assert not term and info["override"] is True
+    assert info["applied_action"] == pytest.approx([1.0, 0.1])
+    assert info["applied_action"].dtype == np.float64
+    _, _, _, _, info = env.step(np.array([np.nan, 0.0]))
+    assert info["applied_action"] == pytest.approx([1.0, 0.1])
+    assert info["applied_action"].dtype == np.float64
+    over, nan = log.ticks[1][5], log.ticks[2][5]
+    assert over["override"] is True and over["nonfinite"] is False
+    assert nan["override"] is False and nan["nonfinite"] is True
+    assert len(log.cars) == 3 and all(c is car for c in log.cars)
+
+
+def test_reset_info_gives_the_speed_of_the_reading_the_episode_starts_from():
+    car = ScriptedCar(reading(0.5), [reading(1.0, hit=True), reading(-0.25), reading(-0.75)],
+                      resume=reading(0.0, hit=True))
+    env = scripted_env(car, base=(-1.0, 0.0), restart_clear_steps=2)
+    _, info = env.reset(seed=0)
+    assert info["speed"] == 0.5
+    env.step(np.zeros(2))  # the collision
+    _, info = env.reset()
+    assert info["reset_steps"] == 2 and info["speed"] == -0.75
+
+
+def test_the_seeded_start_never_tells_the_base_policy_it_recovers():
+    # a run that starts in a contact is not a reset: the base policy plans as a driver
+    car = ScriptedCar(reading(0.0, hit=True), [reading(0.0)])
+    base = Recovering()
+    env = envs.ResetFreeEnv(car, EnvConfig(), base, lambda scan: bool(scan[0] < 0.1))
+    _, info = env.reset(seed=0)
+    assert info["collision"] and base.seen == [False] * 3 and base.recovering is False
+    env.step(np.zeros(2))
+    assert base.seen == [False] * 4
+
+
+def test_a_beam_exactly_at_the_sector_edge_counts_as_ahead():
+    edge = float(SCAN_ANGLES[620])  # 80 beams left of the nose; beam 460 is its mirror
+    assert -float(SCAN_ANGLES[460]) == edge
+    for beam, restartable in [(620, False), (460, False), (621, True), (459, True)]:
+        start = reading(0.0)
+        start.scan[beam] = 0.3
+        env = scripted_env(ScriptedCar(start, []), restart_free_angle=edge)
+        env.reset(seed=0)
+        assert env.front.tolist() == list(range(460, 621))
+        assert env.restartable() is restartable
+
+
+class PosedCar(ScriptedCar):
+    """A scripted car that reports its pose: after its k-th step at (0.01 k, -0.02 k, 0.5)."""
+
+    def __init__(self, start, steps, resume=None):
+        super().__init__(start, steps, resume)
+        self.k = 0
+
+    def step(self, speed, steering):
+        self.k += 1
+        return super().step(speed, steering)
+
+    def info(self):
+        return {"pose": (0.01 * self.k, -0.02 * self.k, 0.5)}
+
+
+def test_the_trail_holds_the_last_250_positions_only_with_a_render_mode():
+    car = PosedCar(reading(0.5), [reading(1.0)] * 260)
+    env = envs.ResetFreeEnv(car, EnvConfig(), StandIn(), lambda scan: False,
+                            render_mode="rgb_array")
+    env.reset(seed=0)
+    assert list(env.path) == []  # a seeded start begins a new trail
+    for _ in range(3):
+        env.step(np.zeros(2))
+    assert list(env.path) == [(0.01 * k, -0.02 * k) for k in (1, 2, 3)]  # x, y of each pose
+    for _ in range(257):
+        env.step(np.zeros(2))
+    assert list(env.path) == [(0.01 * k, -0.02 * k) for k in range(11, 261)]  # the last 250
+    env = envs.ResetFreeEnv(PosedCar(reading(0.5), [reading(1.0)] * 5), EnvConfig(), StandIn(),
+                            lambda scan: False)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.zeros(2))
+    assert len(env.path) == 0  # no render mode: no trail
+
+
+def test_render_draws_the_trail_behind_the_car_and_the_car_red_in_a_contact():
+    car = PosedCar(reading(0.5), [reading(1.0)] * 99 + [reading(1.0, hit=True)])
+    env = envs.ResetFreeEnv(car, EnvConfig(), StandIn(), lambda scan: bool(scan[0] < 0.1),
+                            render_mode="rgb_array", arena=(3.0, 1.0))
+    env.reset(seed=0)
+    assert not np.any(np.all(env.render() == (80, 120, 230), axis=-1))  # no trail yet
+    for _ in range(100):
+        _, _, term, _, _ = env.step(np.zeros(2))
+    assert term  # the last step ends in a contact, at (1, -2)
+    frame = env.render()
+    half = 3.0 * 1.05
+    scale = 400 / (2 * half)
+
+    def world(mask):  # the world (x, y) of each pixel of the mask
+        rows, cols = np.nonzero(mask)
+        return (cols + 0.5) / scale - half, half - (rows + 0.5) / scale
+
+    x, y = world(np.all(frame == (80, 120, 230), axis=-1))  # the trail, one pixel a pose
+    assert len(x) > 50 and np.max(np.abs(y + 2 * x)) < 0.03  # on the line y = -2 x
+    assert x.min() < 0.05 and x.max() > 0.6  # from the first pose to the car's tail
+    x, y = world(np.all(frame == (220, 40, 40), axis=-1))  # the car, red: in a contact
+    assert len(x) > 300 and not np.any(np.all(frame == (240, 150, 30), axis=-1))
+    assert x.mean() == pytest.approx(1.0, abs=0.02) and y.mean() == pytest.approx(-2.0, abs=0.02)
+    x, y = world(np.all(frame == (30, 170, 60), axis=-1))  # the scan: 3 m returns (in view)
+    assert len(x) > 500 and np.max(np.hypot(x - 1.0, y + 2.0)) < 3.2

@@ -53,7 +53,9 @@ TARGETS = {
                # the SCIP codec; HokuyoClient is the TCP client (emulator tests)
                ["hardware.hokuyo.x_*", "hardware.hokuyo.xǁReplyFramerǁ*",
                 "hardware.hokuyo.xǁReplyǁ*"]),
-    "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker and not render"], None),
+    # all of tests/test_mdp.py but gymnasium's env checker (it drives the real MPPI base policy);
+    # the render tests stay in (a frame takes milliseconds): they alone call render
+    "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
