@@ -758,6 +758,50 @@ def test_capsule_returns_edges_defaults_and_only_the_returns_inside():
     assert capsule_returns(near) == pytest.approx([0.1 + 0.1125 + 0.19], abs=1e-9)
 
 
+def test_capsule_defaults_and_a_return_exactly_on_its_boundary():
+    # footprint_circles' defaults are the F1TENTH car's: the end circles 0.58 / 2 - 0.31 / 4
+    # from the CG, radius 0.31 / 2 + 0.05
+    offsets, radius = footprint_circles()
+    assert offsets == pytest.approx([-0.2125, 0.0, 0.2125], abs=1e-12)
+    assert radius == pytest.approx(0.205, abs=1e-12)
+    # the capsule is closed: a return exactly on its boundary is inside. With binary-exact
+    # sizes (end circle 0.375 m ahead of the CG, radius 0.5, LiDAR 0.125 m ahead) a return
+    # 0.75 m straight ahead of the LiDAR lies exactly 0.5 m from the front circle's centre
+    car = dict(margin=0.25, length=1.0, width=0.5, lidar_x=0.125)
+    on = np.full(1081, np.nan)
+    on[540] = 0.75
+    assert capsule_returns(on, **car) == pytest.approx([0.875])
+    on[540] = np.nextafter(0.75, 1.0)
+    assert capsule_returns(on, **car).size == 0
+
+
+def test_terminal_cost_follows_the_last_pose_of_a_sharply_turning_rollout():
+    # 100 ms steps (reset_dt_far's) at 1 m/s and steering 0.4 rad: the yaw grows by 0.128 rad
+    # and the CG moves 10 cm a step, so the terminal pose (the last CG carried on 0.2 s along the last step's
+    # heading, the capsule turned as the last yaw) differs by cells from the one a step
+    # earlier. On a level that rises along x and y (never lethal) with w_clear 0 the reward
+    # is the speed terms plus - w_terminal x the level under that capsule, computed here from
+    # the rollout by hand
+    p = MPPI(MPPIConfig(num_samples=1, w_clear=0.0), seed=0)
+    cm = p.costmap
+    i, j = np.meshgrid(np.arange(cm.n), np.arange(cm.n), indexing="ij")
+    cm.level[:] = (0.9 * (i + 2 * j) / (3 * cm.n)).astype(np.float32).reshape(-1)
+    act = hold(1.0, 0.4)
+    roll = p.predict(act, 1.0, 0.4, 0.1)
+    x, y, v = roll.x[:, 0].copy(), roll.y[:, 0].copy(), roll.v[:, 0].copy()
+    yaw, heading = roll.yaw[:, 0].copy(), np.arctan2(roll.sin_heading[:, 0], roll.cos_heading[:, 0])
+    assert yaw[-1] - yaw[-2] > 0.1 and yaw[-1] > 1.0  # turning hard
+    ends = []  # the terminal capsule's three circles, in cells, by hand
+    tx, ty = x[-1] + 0.2 * v[-1] * math.cos(heading[-1]), y[-1] + 0.2 * v[-1] * math.sin(heading[-1])
+    for off in (-0.2125, 0.0, 0.2125):
+        cx, cy = tx + off * math.cos(yaw[-1]), ty + off * math.sin(yaw[-1])
+        ends.append(cm.level[int((cx - cm.origin) / cm.res) * cm.n + int((cy - cm.origin) / cm.res)])
+    level = max(ends)
+    r = p.rollout_reward(act, 1.0, 0.4, 0.1)
+    assert r.dtype == np.float64  # summed in float64: R / lambda needs the digits
+    assert r[0] == pytest.approx(v.sum() - 10.0 * level, rel=1e-6)
+
+
 def test_solve_takes_the_contact_from_the_planner_footprint():
     # the capsule reaches 0.1125 + 0.205 m ahead of the LiDAR: a return at 0.4 m is clear of
     # it, and inside it with a margin 0.1 m wider (the planner's collision_margin)
