@@ -53,3 +53,23 @@ def test_unknown_target_is_one_line():
                        capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and p.stderr.strip().splitlines() == [
         f"error: unknown target 'nosuch'; choose from {', '.join(mutation.TARGETS)}"]
+
+
+def test_report_tables_saved_results_with_their_survivors(tmp_path, monkeypatch):
+    r = {"target": "mdp", "file": "envs/mdp.py", "killed": 425, "counted": 443, "timeouts": 2,
+         "score": 100.0 * 425 / 443, "message": 1, "score_behaviour": 100.0 * 425 / 442,
+         "seconds": 138.0, "load": 3.5, "commit": "abc1234", "date": "2026-12-17",
+         "survivors": [["envs.mdp.xǁResetFreeEnvǁstep__mutmut_12", "survived", False,
+                        ["-    a = x.reshape(-1)", "+    a = x.reshape(-2)"]]]}
+    text = mutation.report([r])
+    row = [x for x in text.splitlines() if x.startswith("| `mdp`")]
+    assert row == ["| `mdp` | `envs/mdp.py` | abc1234 | 2026-12-17 | 443 | 425 (2 by timeout) | "
+                   "95.9% | 96.2% | 2.3 min (3.5) |"]
+    assert "- survived: `envs.mdp.xǁResetFreeEnvǁstep__mutmut_12`" in text
+    assert "  `+ a = x.reshape(-2)`" in text
+    # saved and loaded back as the report reads them
+    monkeypatch.setattr(mutation, "RESULTS", str(tmp_path))
+    mutation.save(r)
+    assert mutation.load_results(["mdp"]) == [r]
+    with pytest.raises(SystemExit, match="no saved result for sim"):
+        mutation.load_results(["sim"])

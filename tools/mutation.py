@@ -12,10 +12,18 @@ The run happens in a scratch copy of the working tree (/tmp/mutation/<target>), 
 repository, because mutmut writes its mutants and its config next to the code. Not part of
 CI: a run takes minutes to hours. Exit status 0 when every target reaches --min-score.
 Timeouts count as killed (mutmut's rule: the mutant made the tests hang).
+
+Each target's result (score, survivors with their diffs, the commit, date, load and time) is
+saved to runs/mutation/<target>.json; `--report FILE` writes the table of all saved results
+(the README's figures come from it), and `--collect` re-reads the results of targets already
+run (their scratch copies) without running anything.
+
+    python tools/mutation.py --report docs/mutation.md
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import shutil
@@ -25,6 +33,8 @@ import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CODE = ["envs", "hardware", "mppi.py", "sac.py", "ppo.py", "tdmpc2.py"]
+RESULTS = os.path.join(REPO, "runs", "mutation")  # one <target>.json per target run
+COMMIT_FILE = ".mutation_commit"  # in the scratch copy: the commit its files came from
 
 SAC_UNIT = ("td_target or critic_loss or policy_loss or actor_step or temperature or polyak "
             "or log_prob or scales or replay_buffer")
@@ -110,6 +120,10 @@ def scratch_copy(target: str) -> str:
         if os.path.isfile(os.path.join(REPO, f)):
             os.makedirs(os.path.join(work, os.path.dirname(f)), exist_ok=True)
             shutil.copy2(os.path.join(REPO, f), os.path.join(work, f))
+    commit = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], cwd=REPO,
+                            capture_output=True, text=True).stdout.strip() or "unknown"
+    with open(os.path.join(work, COMMIT_FILE), "w") as f:
+        f.write(commit + "\n")
     return work
 
 
@@ -125,6 +139,22 @@ def run_target(target: str, children: int, timeout_constant: float = 10.0) -> di
     seconds = time.time() - t0
     if p.returncode != 0:
         sys.exit(f"error: mutmut failed on {target} (see {work}):\n{(p.stdout + p.stderr)[-3000:]}")
+    r = collect(target, seconds)
+    r.update(children=children, load=round(os.getloadavg()[0], 1))
+    return r
+
+
+def collect(target: str, seconds: float | None = None) -> dict:
+    """The score and survivors of a target from its scratch copy's mutmut results."""
+    path, _, patterns = TARGETS[target]
+    work = os.path.join("/tmp/mutation", target)
+    if not os.path.isdir(os.path.join(work, "mutants")):
+        sys.exit(f"error: no mutmut results for {target} in {work}: run the target first")
+    try:
+        with open(os.path.join(work, COMMIT_FILE)) as f:
+            commit = f.read().strip()
+    except OSError:
+        commit = "unknown"
     res = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=work,
                          capture_output=True, text=True, check=True).stdout
     status = dict(re.findall(r"^\s+(\S+): (.+)$", res, re.M))
@@ -144,7 +174,54 @@ def run_target(target: str, children: int, timeout_constant: float = 10.0) -> di
             "timeouts": timeouts, "score": 100.0 * killed / max(counted, 1), "seconds": seconds,
             "message": len(message),
             "score_behaviour": 100.0 * killed / max(counted - len(message), 1),
+            "commit": commit, "date": results_date(work),
             "survivors": [(k, status[k], k in message, diffs[k]) for k in survivors]}
+
+
+def results_date(work: str) -> str:
+    """The day mutmut last wrote a verdict in this scratch copy."""
+    metas = [os.path.join(d, f) for d, _, fs in os.walk(os.path.join(work, "mutants"))
+             for f in fs if f.endswith(".meta")]
+    return time.strftime("%Y-%m-%d", time.localtime(max(map(os.path.getmtime, metas), default=0)))
+
+
+def save(r: dict) -> str:
+    os.makedirs(RESULTS, exist_ok=True)
+    out = os.path.join(RESULTS, f"{r['target']}.json")
+    with open(out, "w") as f:
+        json.dump(r, f, indent=1, ensure_ascii=False)
+    return out
+
+
+def report(results: list[dict]) -> str:
+    """A markdown table of saved results, then each target's survivors with their diffs."""
+    lines = ["| target | file | commit | date | mutants | killed | score | without message text "
+             "| time (load) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        t = "?" if r.get("seconds") is None else f"{r['seconds'] / 60:.1f} min"
+        if r.get("load") is not None:
+            t += f" ({r['load']})"
+        lines.append(f"| `{r['target']}` | `{r['file']}` | {r['commit']} | {r['date']} | "
+                     f"{r['counted']} | {r['killed']} ({r['timeouts']} by timeout) | "
+                     f"{r['score']:.1f}% | {r['score_behaviour']:.1f}% | {t} |")
+    for r in results:
+        lines += ["", f"### {r['target']}: {len(r['survivors'])} survivors", ""]
+        for name, status, message, diff in r["survivors"]:
+            lines.append(f"- {status}{' (message text)' if message else ''}: `{name}`")
+            lines += [f"  `{x[0]} {x[1:].strip()}`" for x in diff if x[1:].strip()]
+    return "\n".join(lines) + "\n"
+
+
+def load_results(targets: list[str] | None = None) -> list[dict]:
+    names = targets or [t for t in TARGETS if os.path.exists(os.path.join(RESULTS, f"{t}.json"))]
+    out = []
+    for t in names:
+        try:
+            with open(os.path.join(RESULTS, f"{t}.json")) as f:
+                out.append(json.load(f))
+        except OSError:
+            sys.exit(f"error: no saved result for {t} in {RESULTS}: run the target first")
+    return out
 
 
 def mutant_diff(name: str, work: str) -> list[str]:
@@ -170,7 +247,20 @@ def main() -> None:
     ap.add_argument("--timeout-constant", type=float, default=10.0,
                     help="seconds added to each mutant's test time before x3 (a loaded machine "
                          "needs more: a false timeout counts as killed)")
+    ap.add_argument("--collect", action="store_true",
+                    help="re-read the results of targets already run (their scratch copies "
+                         "under /tmp/mutation) and save them, without running mutmut")
+    ap.add_argument("--report", metavar="FILE",
+                    help="write the table of every saved result (runs/mutation) to FILE and exit")
     a = ap.parse_args()
+    if a.report:
+        results = load_results(a.targets or None)
+        if not results:
+            sys.exit(f"error: no saved results in {RESULTS}: run a target first")
+        with open(a.report, "w") as f:
+            f.write(report(results))
+        print(f"{len(results)} targets: {a.report}")
+        return
     if a.list:
         for name, (path, tests, patterns) in TARGETS.items():
             print(f"{name:8s} {path:20s} {' '.join(tests)}")
@@ -186,11 +276,13 @@ def main() -> None:
         sys.exit("error: mutmut is not installed: pip install -r requirements-dev.txt")
     results = []
     for target in a.targets or list(TARGETS):
-        r = run_target(target, a.children, a.timeout_constant)
+        r = collect(target) if a.collect else run_target(target, a.children, a.timeout_constant)
+        save(r)
         results.append(r)
         print(f"{r['target']:8s} {r['file']:20s} {r['killed']:4d}/{r['counted']:<4d} killed "
               f"{r['score']:5.1f}% ({r['timeouts']} by timeout); {r['score_behaviour']:5.1f}% "
-              f"without the {r['message']} message-text mutants; {r['seconds'] / 60:.1f} min",
+              f"without the {r['message']} message-text mutants"
+              + ("" if r["seconds"] is None else f"; {r['seconds'] / 60:.1f} min"),
               flush=True)
         for name, status, message, diff in r["survivors"]:
             print(f"    {status}{' (message text)' if message else ''}: {name}")
