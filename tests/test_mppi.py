@@ -792,3 +792,349 @@ def test_terminal_cost_is_read_at_the_last_state_of_a_turning_accelerating_rollo
     assert 0.05 < level < 1.0
     r = p.rollout_reward(act, 1.0, 0.0)[0]
     assert r == pytest.approx(v.sum() - 10.0 * level, rel=1e-5)
+
+
+# ------------------------------------------- the cost map cell by cell, against its definition
+# CostMap builds its grid by one FFT and a beam index per cell; these tests hold it to the
+# definition of its docstring: direct sums of the cone and disk over the occupied cells, the
+# nearest beam of each cell centre, the 0.999 cap, the 1e-4 floor, the unknown-space rule.
+def look(cm, x, y):
+    """The map's level at one point (LiDAR frame)."""
+    return cm.lookup(np.array([x]), np.array([y]))[0]
+
+
+def beam_scan(*returns):
+    """A scan whose only returns are (beam, range) pairs."""
+    scan = np.full(1081, np.nan)
+    for beam, r in returns:
+        scan[beam] = r
+    return scan
+
+
+def defined_map(cm, cfg, scan):
+    """(n, n) levels by the definition: each return within [-extent, extent) occupies its
+    cell; a cell at distance d (centre to centre) from an occupied cell is lethal if
+    d <= width / 2 + margin and gets the cone 1 - (d - that) / clearance (>= 0) from it; the
+    cones add up, capped at 0.999, and below 1e-4 are 0; a cell is also lethal when its
+    centre's nearest beam (within half a beam step, else unseen) hit something nearer."""
+    n, res = cm.n, cfg.resolution
+    r_l = cfg.width / 2 + cfg.collision_margin
+    centre = cm.origin + (np.arange(n) + 0.5) * res
+    cx, cy = np.meshgrid(centre, centre, indexing="ij")
+    ok = np.isfinite(scan) & (np.nan_to_num(scan, nan=-1.0) >= 0.02)
+    r = np.where(ok, scan, np.inf)
+    with np.errstate(invalid="ignore"):
+        px, py = r * np.cos(SCAN_ANGLES), r * np.sin(SCAN_ANGLES)
+    e = cfg.extent
+    inside = ok & (px >= -e) & (px < e) & (py >= -e) & (py < e)
+    cells = {(int(math.floor((x - cm.origin) * (1 / res))),
+              int(math.floor((y - cm.origin) * (1 / res)))) for x, y in zip(px[inside], py[inside])}
+    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    cone, lethal = np.zeros((n, n)), np.zeros((n, n), bool)
+    for oi, oj in cells:
+        d = np.hypot((ii - oi) * res, (jj - oj) * res)
+        cone += np.clip(1 - (d - r_l) / cfg.clearance, 0.0, 1.0)
+        lethal |= d <= r_l
+    level = np.where(cone < 1e-4, 0.0, np.minimum(cone, 0.999))
+    angle = np.arctan2(cy, cx)
+    k = np.clip(np.searchsorted(SCAN_ANGLES, angle), 1, 1080)
+    nearest = np.where(np.abs(SCAN_ANGLES[k - 1] - angle) <= np.abs(SCAN_ANGLES[k] - angle),
+                       k - 1, k)
+    seen = np.abs(SCAN_ANGLES[nearest] - angle) <= math.pi / 1440 + 1e-12
+    behind = seen & (np.hypot(cx, cy) > r[nearest])
+    return np.where(lethal | behind, 1.0, level)
+
+
+@pytest.mark.parametrize("kw, returns", [
+    # lethal radius 0.1 + 0.1 = 0.2 m = 8 cells exactly, cone over 0.2 m = 16 cells; one return
+    # on the x axis, one on the 45 degree beam
+    (dict(width=0.2, collision_margin=0.1, clearance=0.2),
+     ((540, 0.5125), (720, 0.505 * math.sqrt(2)))),
+    # extent 0.1 m: 48 cells, mostly pad; the cone (18.2 cells) still whole around returns there
+    (dict(extent=0.1), ((540, 0.0625), (720, 0.0625 * math.sqrt(2)))),
+    # an odd side (81 cells): the FFT's real inverse needs the size given
+    (dict(extent=0.5125), ((540, 0.25), (180, 0.3))),
+])
+def test_cost_map_matches_its_definition_cell_by_cell(kw, returns):
+    cfg = MPPIConfig(**kw)
+    cm = CostMap(cfg)
+    scan = beam_scan(*returns)
+    cm.build(scan)
+    got = cm.level.reshape(cm.n, cm.n)
+    assert got.dtype == np.float32
+    assert got == pytest.approx(defined_map(cm, cfg, scan), abs=1e-5)
+    assert (got == 1.0).sum() > 100 and ((got > 0) & (got < 1)).sum() > 100  # both kinds seen
+
+
+def test_cost_map_lethal_edge_cone_cap_and_floor_by_hand():
+    # lethal radius width / 2 + margin = 0.1 + 0.1 = 0.2 m (8 cells), cone over 0.2 m beyond.
+    # Return A at (0.5125, 0), on the x axis, occupies the cell centred (0.5125, 0.0125);
+    # return B at (0.505, 0.505), on the 45 degree beam, the cell centred (0.5125, 0.5125)
+    cfg = MPPIConfig(width=0.2, collision_margin=0.1, clearance=0.2)
+    cm = CostMap(cfg).build(beam_scan((540, 0.5125), (720, 0.505 * math.sqrt(2))))
+    xa, ya = 0.5125, 0.0125
+    # away from A along -y, k cells: lethal up to and with 8 cells (0.2 m: the disk's edge),
+    # then 1 - (0.025 k - 0.2) / 0.2, 0 from 16 cells (0.4 m) on
+    for k, level in [(0, 1.0), (7, 1.0), (8, 1.0), (9, 0.875), (12, 0.5), (15, 0.125),
+                     (16, 0.0), (17, 0.0)]:
+        assert look(cm, xa, ya - 0.025 * k) == pytest.approx(level, abs=1e-6), k
+    assert look(cm, xa - 0.025 * 8, ya) == 1.0  # the edge along x too
+    # between A and B (10 cells from each, 0.75 + 0.75): capped at 0.999, a float32 level
+    mid = cm.lookup(np.array([xa]), np.array([0.2625]))
+    assert mid.dtype == np.float32 and mid[0] == np.float32(0.999)
+    # 10 cells from A on the far side, 30 from B: A's cone alone (B adds nothing, not less)
+    assert look(cm, xa, ya - 0.25) == pytest.approx(0.75, abs=1e-6)
+    # far from both: exactly 0 (the FFT's round-off floored)
+    assert look(cm, -0.3, -0.6) == 0.0 and look(cm, 0.5, -0.8) == 0.0
+    # behind B along its beam: unknown, lethal, 0.35 m beyond B's cell (out of its cone);
+    # the cell beside it, on the next beam, is free; the 90 degrees behind the car are free
+    assert look(cm, 0.8625, 0.8625) == 1.0 and look(cm, 0.8875, 0.8625) == 0.0
+    assert look(cm, -1.0, 0.0125) == 0.0
+
+
+def test_unknown_space_cell_by_cell_and_the_map_size():
+    cfg = MPPIConfig()
+    cm = CostMap(cfg)
+    # the default map: the extent +-0.9 m and a pad of ceil((0.205 + 0.25) / 0.025) + 1 = 20
+    # cells on each side, 112 cells of 0.025 m from -1.4 m
+    assert cm.n == 112 and cm.origin == pytest.approx(-1.4, abs=1e-12)
+    # every other beam hits something at 1.3 m, beyond the extent everywhere (0.9 sqrt 2 =
+    # 1.27 m): no cone, only the cells behind those returns, on those beams, are lethal
+    comb = np.where(np.arange(1081) % 2 == 0, 1.3, np.nan)
+    cm.build(comb)
+    got = cm.level.reshape(cm.n, cm.n)
+    assert np.array_equal(got, defined_map(cm, cfg, comb))
+    assert (got == 1.0).sum() > 1000 and np.all((got == 0.0) | (got == 1.0))  # some, all lethal
+    # the edges of the field of view: the cells on the diagonals at -135 and +135 degrees
+    # (beams 0 and 1080) are seen, the one beside each, 0.5 degrees further round, is not
+    assert got[0, 0] == 1.0 and got[0, 111] == 1.0
+    assert got[0, 1] == 0.0 and got[0, 110] == 0.0 and got[0, 56] == 0.0
+    # every beam at 1.36 m: the cell centred 1.3625 m ahead is behind it, the one at 1.3375 m
+    # not; beyond the map the border cell answers (1.3875 m: behind the returns); behind the
+    # car, unseen, free
+    cm.build(np.full(1081, 1.36))
+    assert look(cm, 1.34, 0.01) == 0.0 and look(cm, 1.36, 0.01) == 1.0
+    assert look(cm, 5.0, 0.01) == 1.0 and look(cm, 0.01, 5.0) == 1.0
+    assert look(cm, 0.01, -5.0) == 1.0 and look(cm, -5.0, 0.01) == 0.0
+    # every beam at 1.39 m: the border cells (1.3876 m) are before the returns, so free
+    cm.build(np.full(1081, 1.39))
+    assert look(cm, 5.0, 0.01) == 0.0 and look(cm, 0.01, 5.0) == 0.0
+    assert look(cm, 0.01, -5.0) == 0.0
+    assert cm.level.max() == 1.0  # (the corners, 1.9 m out, are behind the returns)
+
+
+def test_a_cell_at_exactly_the_range_of_its_beam_return_is_not_behind_it():
+    cm = CostMap(MPPIConfig())
+    centre = cm.origin + (np.arange(cm.n) + 0.5) * cm.res
+    # the cell centred (1.2625, 0.0375) m, beyond the extent, on beam 547; a return on that
+    # beam at its centre's range (whose float32 rounds below it) leaves it free, the next
+    # cell out on the beam is behind the return
+    d = float(np.hypot(centre[106], centre[57]))
+    assert float(np.float32(d)) < d
+    cm.build(beam_scan((547, d)))
+    assert look(cm, centre[106], centre[57]) == 0.0
+    assert look(cm, centre[107], centre[57]) == 1.0
+
+
+def test_no_return_contributes_nothing_and_the_minimum_range_is_a_return():
+    cm = CostMap(MPPIConfig())
+    # the LiDAR's error codes: NaN, +-inf, 0, below 20 mm, negative: an all-zero map
+    bad = np.full(1081, np.nan)
+    bad[::6], bad[1::6], bad[2::6], bad[3::6], bad[4::6] = 0.0, np.inf, 0.01, -np.inf, -0.5
+    cm.build(bad)
+    assert np.all(cm.level == 0.0)
+    # 20 mm exactly is a return: lethal at the LiDAR
+    cm.build(beam_scan((540, mppi.LIDAR_MIN_RANGE)))
+    assert look(cm, 0.02, 0.0) == 1.0 and look(cm, 0.0, 0.0) == 1.0
+    # a float32 scan is read at its values: float32(0.02) is 19.9999995 mm, below the minimum
+    # (no return, as for the collision indicator); float32(0.5) is a return
+    scan32 = np.full(1081, np.nan, np.float32)
+    scan32[540] = 0.02
+    assert not collision_indicator(scan32)
+    cm.build(scan32)
+    assert np.all(cm.level == 0.0)
+    scan32[540] = 0.5
+    assert look(cm.build(scan32), 0.5, 0.0) == 1.0
+    with pytest.raises(ValueError, match="1081"):
+        cm.build(np.ones(10))
+
+
+def test_returns_enter_the_map_within_the_half_open_extent():
+    # returns within [-extent, extent) on both axes enter (cells pad .. n - pad - 1); the
+    # beams at 0 and +-90 degrees put a return exactly on the axis (cos 1, sin +-1)
+    cm = CostMap(MPPIConfig())
+    for beam, r, near in [(540, 0.9, (0.8, 0.0)),   # x = 0.9: the upper edge, out
+                          (900, 0.9, (0.0, 0.8))]:  # y = 0.9: out
+        cm.build(beam_scan((beam, r)))
+        assert np.all(cm.level == 0.0), beam
+        cm.build(beam_scan((beam, r - 0.001)))
+        assert look(cm, *near) == 1.0, beam
+    # y = -0.8999999999999999 lands exactly on the lower edge of cell 20 (the first within the
+    # extent; 1.4 - 0.9 rounds below 0.5): in
+    r = 0.8999999999999999
+    assert (r * mppi.SCAN_SIN[180] - cm.origin) * cm.inv_res == 20.0
+    cm.build(beam_scan((180, r)))
+    assert look(cm, 0.0, -0.8) == 1.0
+
+
+def test_lookup_on_a_painted_map_at_cell_edges_and_beyond_every_side():
+    # each cell painted with its index, 1000 i + j; cell i spans x from -1.4 + 0.025 i
+    cm = CostMap(MPPIConfig())
+    i, j = np.meshgrid(np.arange(cm.n), np.arange(cm.n), indexing="ij")
+    cm.level[:] = (1000 * i + j).reshape(-1)
+    for x, y, cell in [(1e-9, 1e-9, 56056), (-1e-9, -1e-9, 55055), (0.0251, -0.0249, 57055),
+                       (-1.3751, -1.3749, 1), (-1.3999, 1.3999, 111), (1.3999, -1.3999, 111000),
+                       # beyond the map, on each side and at the corners: the nearest border cell
+                       (-1.4001, 1e-9, 56), (1.4001, 1e-9, 111056),
+                       (1e-9, -1.4001, 56000), (1e-9, 1.4001, 56111),
+                       (-5.0, -5.0, 0), (5.0, 5.0, 111111), (-5.0, 5.0, 111), (5.0, -5.0, 111000),
+                       (-5.0, 0.3, 68), (0.3, 5.0, 68111)]:
+        assert look(cm, x, y) == cell, (x, y)
+    got = cm.lookup(np.array([[-1.41, 0.0], [1.41, 0.0]]), np.array([[0.0, -1.41], [0.0, 1.41]]))
+    assert got.shape == (2, 2) and got.tolist() == [[56, 56000], [111056, 56111]]
+
+
+def test_footprint_on_a_painted_map_picks_each_circles_cell_and_clips_at_the_border():
+    # each cell painted with its index, 1000 i + j (then with its negative): the highest level
+    # under the capsule is the index of the end circle in the highest row (then column), the
+    # lowest that of the other end. The circles: 0.2125 m = 8.5 cells either side of the CG
+    # along the heading
+    cm = CostMap(MPPIConfig())
+    i, j = np.meshgrid(np.arange(cm.n), np.arange(cm.n), indexing="ij")
+    ids = (1000 * i + j).reshape(-1).astype(np.float32)
+    f32 = np.float32
+    c30, s30 = math.cos(math.pi / 6), math.sin(math.pi / 6)
+    # (x, y, cos, sin) of the CG, the cells of the two end circles (i, j)
+    poses = [(0.00625, 0.00625, 1.0, 0.0, (64, 56), (47, 56)),  # cell coords 56.25 -+ 8.5
+             (0.00625, 0.00625, -1.0, 0.0, (64, 56), (47, 56)),
+             (0.00625, 0.00625, 0.0, 1.0, (56, 64), (56, 47)),
+             (0.00625, 0.01, c30, s30, (63, 60), (48, 52)),  # 56.25 +- 7.36, 56.4 +- 4.25
+             (-5.0, 0.00625, 1.0, 0.0, (0, 56), (0, 56)),  # beyond the map: border cells
+             (5.0, 0.00625, 1.0, 0.0, (111, 56), (111, 56)),
+             (0.00625, -5.0, 1.0, 0.0, (64, 0), (47, 0)),
+             (0.00625, 5.0, 1.0, 0.0, (64, 111), (47, 111)),
+             (1.35, 0.00625, 1.0, 0.0, (111, 56), (101, 56)),  # the front circle beyond
+             (-1.34375, -1.34375, 0.0, -1.0, (2, 10), (2, 0))]  # 2.25: the front one beyond
+    x, y, cos, sin = (np.array([p[k] for p in poses], f32) for k in range(4))
+    cm.level[:] = ids
+    hi = cm.footprint(x, y, cos, sin).copy()
+    cm.level[:] = -ids
+    lo = -cm.footprint(x, y, cos, sin)
+    assert hi.tolist() == [1000 * p[4][0] + p[4][1] for p in poses]
+    assert lo.tolist() == [1000 * p[5][0] + p[5][1] for p in poses]
+
+
+# ------------------------------------------------------ the model, step by step by hand
+def rollout_by_hand(cfg, commands, speed, steering, dt, lateral_accel=0.0):
+    """MPPI's model (its docstring) in float64, one step at a time: steering slews toward the
+    command at sv_max; speed by the low-level gain (10 a_max / 20 accelerating forward,
+    10 a_max / 5 braking from forward, 2 a_max / 20 from rest or braking a reverse, 2 a_max / 5
+    reversing harder) within a_max; the CG moves v dt along yaw-before-the-step + beta,
+    beta = atan(lr / L tan delta); yaw += v tan(delta) / L dt (at most lateral_accel /
+    max(|v|, 0.1) per s when given). Rows (x, y, yaw, v, delta, heading); the CG starts at
+    -lidar_x in the LiDAR frame."""
+    a, L = cfg.a_max, cfg.wheelbase
+    v, delta, yaw, x, y = speed, steering, 0.0, -cfg.lidar_x, 0.0
+    rows = []
+    for v_cmd, delta_cmd in commands:
+        err = v_cmd - v
+        if v > 0:
+            kp = 10 * a / 20 if err > 0 else 10 * a / 5
+        else:
+            kp = 2 * a / 20 if err > 0 else 2 * a / 5
+        v += min(max(kp * err * dt, -a * dt), a * dt)
+        delta += min(max(delta_cmd - delta, -cfg.sv_max * dt), cfg.sv_max * dt)
+        rate = v * math.tan(delta) / L
+        if lateral_accel > 0:
+            limit = lateral_accel / max(abs(v), 0.1)
+            rate = min(max(rate, -limit), limit)
+        heading = yaw + math.atan(cfg.lr / L * math.tan(delta))
+        x += v * math.cos(heading) * dt
+        y += v * math.sin(heading) * dt
+        yaw += rate * dt
+        rows.append((x, y, yaw, v, delta, heading))
+    return np.array(rows)
+
+
+MODEL_CFG = dict(num_samples=3, dt=0.02, wheelbase=0.3, lr=0.12, lidar_x=0.15, sv_max=2.0,
+                 a_max=6.0)
+
+
+@pytest.mark.parametrize("lateral_accel, start, plans", [
+    # no friction limit. From 1 m/s at 0.1 rad: accelerate (gain 10 a_max / 20 = 3, then at
+    # a_max toward 4 m/s), brake at a_max, the steering slewing 0.04 rad per step to 0.4 and
+    # back; a small steering error taken whole, braking by gain 10 a_max / 5 = 12 within a_max,
+    # then slewing to -0.3; holding the start. From -0.5 m/s: reverse harder (gain 2 a_max / 5
+    # = 2.4), then brake the reverse (gain 2 a_max / 20 = 0.6) steering across; holding;
+    # braking to rest with the steering slewing
+    (0.0, (1.0, 0.1),
+     [[(2.5, 0.4)] * 3 + [(4.0, 0.4)] * 2 + [(0.2, -0.1)] * 3,
+      [(1.5, 0.12)] * 2 + [(1.1, 0.12)] * 3 + [(1.1, -0.3)] * 3,
+      [(1.0, 0.1)] * 8]),
+    (0.0, (-0.5, -0.05),
+     [[(-1.0, -0.3)] * 4 + [(0.5, 0.2)] * 4,
+      [(-0.5, -0.05)] * 8,
+      [(0.0, 0.35)] * 8]),
+    # friction limit 0.005 m/s^2: below 0.1 m/s the yaw rate is at most 0.005 / 0.1 = 0.05 rad/s
+    # (the model alone turns at 0.052 tan 0.34 / 0.3 = 0.06 rad/s and up), at 2 m/s at most
+    # 0.0025 rad/s, on both sides
+    (0.005, (0.05, 0.3),
+     [[(0.08, 0.4)] * 8, [(2.0, -0.3)] * 8, [(-0.09, -0.35)] * 8]),
+])
+def test_model_rollout_against_a_step_by_step_model(lateral_accel, start, plans):
+    cfg = MPPIConfig(**MODEL_CFG)
+    p = MPPI(cfg, seed=0)
+    act = np.array(plans, np.float32).transpose(1, 2, 0)  # (T, 2, K)
+    roll = p.predict(act, *start, cfg.dt, lateral_accel)
+    for k, plan in enumerate(plans):
+        ref = rollout_by_hand(cfg, [tuple(map(float, np.float32(c))) for c in plan], *start,
+                              cfg.dt, lateral_accel)
+        x, y, yaw, v, delta, heading = ref.T
+        assert roll.v[:, k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+        assert np.arctan(roll.tan_delta[:, k]) == pytest.approx(delta, rel=1e-5, abs=1e-6), k
+        assert roll.yaw[:, k] == pytest.approx(yaw, rel=1e-5, abs=1e-7), k
+        assert roll.x[:, k] == pytest.approx(x, rel=1e-5, abs=1e-7), k
+        assert roll.y[:, k] == pytest.approx(y, rel=1e-5, abs=1e-7), k
+        assert roll.cos_yaw[:, k] == pytest.approx(np.cos(yaw), abs=1e-6), k
+        assert roll.sin_yaw[:, k] == pytest.approx(np.sin(yaw), abs=1e-6), k
+        assert roll.cos_heading[:, k] == pytest.approx(np.cos(heading), abs=1e-6), k
+        assert roll.sin_heading[:, k] == pytest.approx(np.sin(heading), abs=1e-6), k
+
+
+def test_model_rollout_decisive_steps_by_hand():
+    cfg = MPPIConfig(**MODEL_CFG)
+    p = MPPI(cfg, seed=0)
+    # the first step's heading is beta of the first step's steering: from 0.1 rad slewing
+    # 0.04 rad per 20 ms step toward 0.4, delta = 0.14 then 0.18
+    roll = p.predict(hold(1.0, 0.4, 3)[:2], 1.0, 0.1, 0.02)
+    beta0 = math.atan(0.12 / 0.3 * math.tan(0.14))
+    assert roll.cos_heading[0, 0] == pytest.approx(math.cos(beta0), abs=1e-7)
+    assert roll.sin_heading[0, 0] == pytest.approx(math.sin(beta0), abs=1e-7)
+    assert roll.x[0, 0] == pytest.approx(-0.15 + 1.0 * math.cos(beta0) * 0.02, abs=1e-7)
+    # friction limit below 0.1 m/s: 0.005 / 0.1 rad/s, not 0.005 / 0.08
+    yaw = p.predict(hold(0.08, 0.3, 3), 0.08, 0.3, 0.02, lateral_accel=0.005).yaw
+    assert yaw[0, 0] == pytest.approx(0.05 * 0.02, rel=1e-5)
+
+
+def test_model_rollout_and_footprint_work_in_their_scratch():
+    # a warm predict allocates no (T, K) array (only numpy's ufunc buffers, about 64 KiB): at
+    # T = 100, K = 1024 one such array is 400 KiB. footprint answers in its scratch: the same
+    # array on every call of one shape
+    import tracemalloc
+    steps, k = 100, 1024
+    p = MPPI(MPPIConfig(num_samples=k), seed=0)
+    act = np.zeros((steps, 2, k), np.float32)
+    act[:, 0], act[:, 1] = np.linspace(-1.0, 3.0, k), np.linspace(-0.4, 0.4, k)
+    for _ in range(2):
+        p.predict(act, 1.0, 0.1, 0.01, lateral_accel=2.45)
+    tracemalloc.start()
+    try:
+        p.predict(act, 1.0, 0.1, 0.01, lateral_accel=2.45)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 128 * 1024, f"predict allocated {peak / 1024:.0f} KiB"
+    cm = p.costmap
+    x = np.zeros((T, 8), np.float32)
+    first = cm.footprint(x, x, x + 1, x)
+    assert cm.footprint(x + 0.5, x, x + 1, x) is first
