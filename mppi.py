@@ -267,7 +267,9 @@ class CostMap:
         self.occ.reshape(-1)[i[ok].astype(np.int64) * self.n + j[ok].astype(np.int64)] = 1.0
         spectrum = np.fft.rfft2(self.occ, out=self.spectrum)
         spectrum *= self.kernel_f
-        conv = np.fft.irfft2(self.spectrum, s=(self.n, self.n), out=self.conv).reshape(-1)
+        # irfftn, not irfft2: numpy 2.4's irfft2 ignores out= (a fresh 100 KB array a build)
+        conv = np.fft.irfftn(self.spectrum, s=(self.n, self.n), axes=(0, 1),
+                             out=self.conv).reshape(-1)
         np.minimum(conv, 0.999, out=level)
         np.copyto(level, 0.0, where=level < 1e-4)  # FFT round-off far from any return
         np.greater(conv, 0.5 * self.LETHAL, out=mask)
@@ -306,7 +308,8 @@ class CostMap:
         flat = idx[0]
         flat *= self.n
         flat += idx[1]
-        np.take(self.level, flat, out=b.level)
+        np.take(self.level, flat, out=b.level, mode="clip")  # in the map already; "raise"
+        # would buffer the output (a fresh array the size of it on every call)
         return np.max(b.level, axis=0, out=b.max)
 
     def _scratch(self, shape: tuple) -> SimpleNamespace:

@@ -100,8 +100,9 @@ def test_footprint_lookup_against_hand_computed_capsule():
 
 def test_a_warm_solve_allocates_no_large_arrays():
     """Fresh large temporaries cost page faults on every solve (about 0.3 ms of the 1 ms
-    budget, measured): the planner keeps its arrays. What remains is the FFT's own work
-    space (about 0.2 MB); the planner without reuse peaked at 1.4 MB."""
+    budget, measured): the planner keeps its arrays. What remains is the inverse FFT's own
+    work space (about 0.1 MB); the planner without reuse peaked at 1.4 MB, and with numpy's
+    irfft2 (which ignores out=) and take's default mode (which buffers) at 0.23 MB."""
     import tracemalloc
     planner = MPPI(MPPIConfig(), seed=0)
     scan = wall_ahead(0.8)
@@ -113,7 +114,7 @@ def test_a_warm_solve_allocates_no_large_arrays():
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert peak < 512 * 1024, f"a solve allocated {peak / 1024:.0f} KiB"
+    assert peak < 192 * 1024, f"a solve allocated {peak / 1024:.0f} KiB"
 
 
 def test_model_rollout_against_hand_computed_values():
@@ -775,22 +776,27 @@ def test_capsule_defaults_and_a_return_exactly_on_its_boundary():
     assert capsule_returns(on, **car).size == 0
 
 
-def test_terminal_cost_follows_the_last_pose_of_a_sharply_turning_rollout():
-    # 100 ms steps (reset_dt_far's) at 1 m/s and steering 0.4 rad: the yaw grows by 0.128 rad
-    # and the CG moves 10 cm a step, so the terminal pose (the last CG carried on 0.2 s along the last step's
-    # heading, the capsule turned as the last yaw) differs by cells from the one a step
-    # earlier. On a level that rises along x and y (never lethal) with w_clear 0 the reward
-    # is the speed terms plus - w_terminal x the level under that capsule, computed here from
-    # the rollout by hand
+@pytest.mark.parametrize("s_turn", [False, True])
+def test_terminal_cost_follows_the_last_pose_of_a_sharply_turning_rollout(s_turn):
+    # 100 ms steps (reset_dt_far's) at 1 m/s and steering 0.4 rad: the yaw changes by 0.128
+    # rad and the CG moves 10 cm a step, so the terminal pose (the last CG carried on 0.2 s
+    # along the last step's heading, the capsule turned as the last yaw) differs by cells from
+    # the one a step earlier: in x after a left turn (the last yaw 1.28 rad), in y after an S
+    # turn (left, then right: the last yaw near 0, where its sine changes fastest). On a level
+    # that rises along x and y (never lethal) with w_clear 0 the reward is the speed terms plus
+    # - w_terminal x the level under that capsule, computed here from the rollout by hand
     p = MPPI(MPPIConfig(num_samples=1, w_clear=0.0), seed=0)
     cm = p.costmap
     i, j = np.meshgrid(np.arange(cm.n), np.arange(cm.n), indexing="ij")
     cm.level[:] = (0.9 * (i + 2 * j) / (3 * cm.n)).astype(np.float32).reshape(-1)
     act = hold(1.0, 0.4)
+    if s_turn:
+        act[4:, 1] = -0.4  # the yaw back to -0.05 rad at the end
     roll = p.predict(act, 1.0, 0.4, 0.1)
     x, y, v = roll.x[:, 0].copy(), roll.y[:, 0].copy(), roll.v[:, 0].copy()
     yaw, heading = roll.yaw[:, 0].copy(), np.arctan2(roll.sin_heading[:, 0], roll.cos_heading[:, 0])
-    assert yaw[-1] - yaw[-2] > 0.1 and yaw[-1] > 1.0  # turning hard
+    assert abs(yaw[-1] - yaw[-2]) > 0.1  # turning hard
+    assert abs(yaw[-1]) < 0.2 if s_turn else yaw[-1] > 1.0
     ends = []  # the terminal capsule's three circles, in cells, by hand
     tx, ty = x[-1] + 0.2 * v[-1] * math.cos(heading[-1]), y[-1] + 0.2 * v[-1] * math.sin(heading[-1])
     for off in (-0.2125, 0.0, 0.2125):
