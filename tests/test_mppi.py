@@ -1188,3 +1188,28 @@ def test_model_rollout_and_footprint_work_in_their_scratch():
     x = np.zeros((T, 8), np.float32)
     first = cm.footprint(x, x, x + 1, x)
     assert cm.footprint(x + 0.5, x, x + 1, x) is first
+
+
+def test_cost_map_build_and_footprint_lookup_allocate_no_output_sized_arrays_and_warn_nothing():
+    # a footprint lookup of 10 x 1024 poses gathers 30720 levels: np.take's default mode
+    # ("raise") buffers them in a fresh 120 KiB array on every call; the indices are clipped
+    # into the map already, so mode="clip" writes in place. A build warns nothing (numpy's
+    # irfftn deprecates a shape given without its axes)
+    import tracemalloc
+    p = MPPI(MPPIConfig(), seed=0)
+    cm = p.costmap
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cm.build(wall_ahead(0.8))
+    rng = np.random.default_rng(0)
+    x, y = (rng.uniform(-1.0, 1.0, (T, 1024)).astype(np.float32) for _ in range(2))
+    yaw = rng.uniform(-math.pi, math.pi, (T, 1024))
+    c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+    cm.footprint(x, y, c, s)
+    tracemalloc.start()
+    try:
+        cm.footprint(x, y, c, s)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 1024, f"a footprint lookup allocated {peak / 1024:.0f} KiB"
