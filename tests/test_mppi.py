@@ -537,12 +537,14 @@ class Spy:
 
     def __init__(self, planner, answer=None, all_hit=False, face_blocked=None):
         self.calls, self.actions, self.answer, self.all_hit = [], [], answer, all_hit
+        self.states = []  # the (speed, steering) each rollout starts from
         self.face_blocked = face_blocked
         self.real, self.p = planner.rollout_reward, planner
         planner.rollout_reward = self
 
     def __call__(self, actions, speed, steering, dt=None, reset_mode=False):
         self.calls.append((dt, reset_mode))
+        self.states.append((speed, steering))
         self.actions.append(actions.copy())
         r = self.real(actions, speed, steering, dt, reset_mode)
         if self.all_hit:  # as if no sampled plan left the collision
@@ -621,8 +623,9 @@ def test_reset_mode_looks_further_when_no_plan_leaves_the_collision():
         return r
     p = MPPI(MPPIConfig(num_samples=8), seed=0)
     spy = Spy(p, answer, all_hit=True)
-    a = p.solve(FRONT_CONTACT, 0.0, 0.0)
+    a = p.solve(FRONT_CONTACT, 0.4, -0.1)
     assert spy.calls == [(0.05, True), (0.1, True)]
+    assert spy.states == [(0.4, -0.1), (0.4, -0.1)]  # both from the car's speed and steering
     assert a == pytest.approx(spy.actions[1][0, :, 3])
     p = MPPI(MPPIConfig(num_samples=8, reset_dt_far=0.0), seed=0)  # 0: never
     spy = Spy(p, answer, all_hit=True)
