@@ -195,7 +195,10 @@ def save(r: dict) -> str:
 
 def report(results: list[dict]) -> str:
     """A markdown table of saved results, then each target's survivors with their diffs."""
-    lines = ["| target | file | commit | date | mutants | killed | score | without message text "
+    lines = ["# Mutation testing: the saved results", "",
+             "Written by `python tools/mutation.py --report` from runs/mutation (mutmut runs of "
+             "the commit each row names; time with the 1-minute load average at its end).", "",
+             "| target | file | commit | date | mutants | killed | score | without message text "
              "| time (load) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         t = "?" if r.get("seconds") is None else f"{r['seconds'] / 60:.1f} min"
