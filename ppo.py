@@ -688,6 +688,10 @@ def main() -> None:
                 writer.add_scalar("charts/episodic_length", length, global_step)
                 writer.add_scalar("charts/collisions", collisions, global_step)
                 writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
+                if "episode_stats" in info:  # Sec. IV-D's failure modes: barely moving, back and forth
+                    writer.add_scalar("charts/slow_share", info["episode_stats"]["slow_share"], global_step)
+                    writer.add_scalar("charts/speed_sign_changes",
+                                      info["episode_stats"]["speed_sign_changes"], global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
                 writer.add_scalar("charts/driven_SPS", driven_sps, global_step)

@@ -61,6 +61,10 @@ class BasePolicy(Protocol):
 SPEED_BOUNDS = (-3.0, 4.0)       # m/s
 YAW_RATE_BOUNDS = (-8.0, 8.0)    # rad/s (3 m/s on a 0.4 m radius)
 ACCEL_BOUNDS = (-20.0, 20.0)     # m/s^2 (~2 g; wall impacts saturate)
+# episode_stats: "barely moving" is below SLOW_SPEED; a speed command within SIGN_DEADBAND of
+# zero has no direction (so a stop is not counted as back and forth)
+SLOW_SPEED = 0.3                 # m/s
+SIGN_DEADBAND = 0.05             # m/s
 
 
 def downsample_indices(num_beams: int, scan_beams: int = 1081) -> np.ndarray:
@@ -199,6 +203,7 @@ class ResetFreeEnv(gym.Env):
                 self.base_policy.recovering = False
         self.episode_steps = 0
         self.episode_path = []
+        self._drive_stats = [0.0, 0, 0, 0.0]  # speed sum, slow steps, sign changes, last sign
         if self.tick_log is not None:
             self.tick_log.event("episode_start", {"reset_steps": reset_steps,
                                                   "reset_timeout": timeout, "seed": seed})
@@ -241,11 +246,31 @@ class ResetFreeEnv(gym.Env):
                      truncated=truncated, episode_step=self.episode_steps, info=info)
         if "pose" in info:
             self.episode_path.append(info["pose"])
+        self._count_drive(v, float(applied[0]))
         if terminated or truncated:
             self.car.hold()
+            info["episode_stats"] = self.episode_stats()
             if self.episode_path:  # the driven path (x, y, yaw) of the episode, for figures
                 info["episode_path"] = np.asarray(self.episode_path, dtype=np.float32)
         return self._obs(), float(reward), terminated, truncated, info
+
+    def _count_drive(self, speed: float, command: float) -> None:
+        st = self._drive_stats
+        st[0] += speed
+        st[1] += abs(speed) < SLOW_SPEED
+        sign = float(np.sign(command)) if abs(command) >= SIGN_DEADBAND else 0.0
+        if sign:  # a command near zero keeps the previous direction
+            st[2] += st[3] != 0.0 and sign != st[3]
+            st[3] = sign
+
+    def episode_stats(self) -> dict:
+        """The episode's driving so far, for the paper's real-world failure modes (Sec. IV-D:
+        SAC "conservative, barely moving or oscillating"): mean measured speed, the share of
+        steps below SLOW_SPEED (|v|, m/s) and the sign changes of the applied speed command
+        (back and forth; commands within SIGN_DEADBAND of zero carry no sign)."""
+        n = max(self.episode_steps, 1)
+        return {"mean_speed": self._drive_stats[0] / n, "slow_share": self._drive_stats[1] / n,
+                "speed_sign_changes": int(self._drive_stats[2])}
 
     def render(self):
         if self.render_mode != "rgb_array":

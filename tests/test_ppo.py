@@ -75,7 +75,8 @@ def test_training_updates_between_whole_episodes(trained):
     assert ck["obs_rms"]["count"] == pytest.approx(4 + sum(lens), abs=1e-3)
     assert ck["return_rms"]["count"] == pytest.approx(sum(lens), abs=1e-3)
     for tag in ("charts/episodic_return", "charts/collisions", "charts/mean_speed",
-                "charts/reset_steps", "charts/SPS", "charts/update_seconds", "losses/value_loss",
+                "charts/reset_steps", "charts/slow_share",
+                "charts/speed_sign_changes", "charts/SPS", "charts/update_seconds", "losses/value_loss",
                 "losses/policy_loss", "losses/approx_kl"):
         assert scalars(run_dir, tag), tag
     assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4

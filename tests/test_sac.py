@@ -66,7 +66,8 @@ def test_training_updates_between_episodes_with_utd_one(trained):
             assert 0 < (target - init[k]).norm() < (online - init[k]).norm()
     assert ck["log_alpha"].item() != 0.0  # the temperature is tuned from alpha = 1
     for tag in ("charts/episodic_return", "charts/episodic_length", "charts/collisions",
-                "charts/mean_speed", "charts/reset_steps", "charts/SPS", "charts/update_seconds",
+                "charts/mean_speed", "charts/reset_steps", "charts/slow_share",
+                "charts/speed_sign_changes", "charts/SPS", "charts/update_seconds",
                 "charts/episode", "losses/qf_loss", "losses/actor_loss", "losses/alpha",
                 "losses/alpha_loss", "losses/qf1_values"):
         assert scalars(run_dir, tag), tag

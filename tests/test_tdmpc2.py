@@ -630,7 +630,8 @@ def test_training_updates_between_episodes(trained):
     assert not torch.equal(model["qs.weight.0"], model["target_qs.weight.0"])  # Polyak lags
     assert ck["buffer"]["lengths"] == [n + 1 for n in lens]
     for tag in ("charts/episodic_return", "charts/collisions", "charts/mean_speed",
-                "charts/reset_steps", "charts/SPS", "charts/update_seconds",
+                "charts/reset_steps", "charts/slow_share",
+                "charts/speed_sign_changes", "charts/SPS", "charts/update_seconds",
                 "charts/plan_ms_median", "charts/deadline_misses", "losses/consistency_loss",
                 "losses/value_loss", "losses/termination_loss", "losses/pi_loss"):
         assert scalars(run_dir, tag), tag

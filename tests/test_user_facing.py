@@ -95,6 +95,10 @@ def test_every_script_ends_with_its_run_folder(tiny_runs, script):
     full = cwd / folder
     assert glob.glob(str(full / "events.out.tfevents.*"))
     assert len(glob.glob(str(full / "paths" / "episode_*.npy"))) == 4
+    slow = [v for _, v in scalars(str(full), "charts/slow_share")]  # one per episode, a share
+    flips = [v for _, v in scalars(str(full), "charts/speed_sign_changes")]  # a count below 12
+    assert len(slow) == len(flips) == 4 and all(0 <= v <= 1 for v in slow)
+    assert all(v == int(v) and 0 <= v < 12 for v in flips)
     assert os.path.isfile(full / "checkpoint.pt") == (script != "mppi.py")
     assert ("checkpoint.pt" in what) == (script != "mppi.py")
     assert "videos/" not in what  # none were recorded
