@@ -26,6 +26,7 @@ import numpy as np
 
 LAST = 20  # episodes averaged in the table (the paper's last-20 mean)
 STUCK = 1000  # envs.EnvConfig.max_reset_steps (default): a reset that gave up
+EPISODE_STEPS = 500  # envs.EnvConfig.max_episode_steps (default): an episode's time limit
 COLORS = {"ppo": "tab:blue", "ppo-residual": "tab:cyan", "sac": "tab:red",
           "sac-residual": "tab:orange", "tdmpc2": "tab:green", "tdmpc2-residual": "tab:olive"}
 
@@ -41,6 +42,13 @@ class Run:
     seconds: float  # wall-clock of the run
     stuck_resets: int  # resets that hit the reset policy's step cap (the car never got free)
     eval_folders: list[str] = field(default_factory=list)
+    # per episode, where the run logged them (envs.mdp episode_stats; empty in older logs)
+    mean_speed: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    slow_share: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sign_changes: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lengths: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # driven steps (episodes and the resets between them) before each episode starts
+    driven_before: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def scalars(folder: str) -> dict[str, list]:
@@ -76,11 +84,32 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
             seconds = ret[-1].wall_time - min(v[0].wall_time for v in s.values())
         coll = s.get("charts/collisions", [])
         resets = [e.value for e in s.get("charts/reset_steps", [])]
+        steps = np.array([e.step for e in ret])
+        per_ep = {name: np.array([e.value for e in s.get(tag, [])]) for name, tag in (
+            ("mean_speed", "charts/mean_speed"), ("slow_share", "charts/slow_share"),
+            ("sign_changes", "charts/speed_sign_changes"),
+            ("lengths", "charts/episodic_length"))}
         runs.append(Run(method, int(seed), tb[-1], np.array([e.value for e in ret]),
-                        np.array([e.step for e in ret]), int(coll[-1].value) if coll else 0,
+                        steps, int(coll[-1].value) if coll else 0,
                         float(seconds), sum(r >= STUCK for r in resets), [d for d in sorted(glob.glob(
-                            os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)]))
+                            os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)],
+                        driven_before=driven_before(steps, per_ep["lengths"], [
+                            (e.step, e.value) for e in s.get("charts/reset_steps", [])]),
+                        **per_ep))
     return runs
+
+
+def driven_before(steps: np.ndarray, lengths: np.ndarray, resets: list) -> np.ndarray:
+    """Driven steps before each episode starts: the episodes before it and every reset logged
+    with them (a script logs the reset that follows an episode at that episode's step)."""
+    if len(lengths) != len(steps):
+        return np.zeros(0)
+    at = np.array([st for st, _ in resets])
+    val = np.array([v for _, v in resets])
+    out = np.empty(len(steps))
+    for i, st in enumerate(steps):
+        out[i] = st - lengths[i] + (val[at < st].sum() if len(at) else 0.0)
+    return out
 
 
 def by_method(runs: list[Run]) -> dict[str, list[Run]]:
@@ -143,6 +172,202 @@ def stats_table(runs: list[Run], title: str, reps: int = 10000, seed: int = 0) -
         rows.append(f"| {m} | {len(rs)} | {per_seed} | {iqm[m][0]:.1f} [{lo:.1f}, {hi:.1f}] "
                     f"| {p} |")
     return "\n".join(rows) + "\n"
+
+
+def last_mean(x: np.ndarray) -> float:
+    return float(np.mean(x[-LAST:])) if len(x) else float("nan")
+
+
+def driving_table(runs: list[Run], title: str) -> str:
+    """The measures of the paper's real-world failure modes (Sec. IV-D: SAC "conservative,
+    barely moving or oscillating") next to the return, over each run's last LAST episodes,
+    mean ± std over seeds."""
+    rows = [f"### {title}: how the methods drive (last {LAST} episodes)", "",
+            "| method | seeds | return | mean speed (m/s) | steps below 0.3 m/s "
+            "| speed-command sign changes per episode | per 100 steps |",
+            "|---|---|---|---|---|---|---|"]
+
+    def ms(vals, fmt):
+        v = [x for x in vals if np.isfinite(x)]
+        return f"{np.mean(v):{fmt}} ± {np.std(v):{fmt}}" if v else "-"
+
+    for m, rs in by_method(runs).items():
+        per100 = [100 * r.sign_changes[-LAST:].sum() / r.lengths[-LAST:].sum()
+                  if len(r.sign_changes) and len(r.lengths) else float("nan") for r in rs]
+        rows.append(f"| {m} | {','.join(str(r.seed) for r in rs)} | "
+                    f"{ms([last_mean(r.returns) for r in rs], '.0f')} | "
+                    f"{ms([last_mean(r.mean_speed) for r in rs], '.2f')} | "
+                    f"{ms([100 * last_mean(r.slow_share) for r in rs], '.0f')}% | "
+                    f"{ms([last_mean(r.sign_changes) for r in rs], '.1f')} | "
+                    f"{ms(per100, '.1f')} |")
+    return "\n".join(rows) + "\n"
+
+
+# The decision rules of the claim table, fixed before the study on the calibrated arena had
+# any learner result (commit of 2026-12-17). "Beats" uses rliable's probability of improvement
+# P(X > Y) over the seeds' last-20 returns with its stratified-bootstrap 95% CI: beats when the
+# CI's lower end is above 0.5, loses when its upper end is below 0.5, undecided otherwise.
+SURPASS_WINDOW = (50, 150)   # "after about 100 episodes": the crossing lies in this range
+SMOOTH_CROSS = 10            # episodes of the moving average that must exceed MPPI's mean
+SLOW_SHARE = 0.25            # "barely moving": over a quarter of the steps below 0.3 m/s
+FLIPS_PER_100 = 5.0          # "oscillating": 5 or more speed-command sign changes per 100 steps
+
+
+def poi(x: list[Run], y: list[Run], reps: int = 2000, seed: int = 0):
+    """rliable's P(X > Y) over the runs' last-20 returns and its 95% CI."""
+    from rliable import library as rly
+    from rliable import metrics
+    a = np.array([[r.returns[-LAST:].mean()] for r in x])
+    b = np.array([[r.returns[-LAST:].mean()] for r in y])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        p, ci = rly.get_interval_estimates(
+            {"x": [a, b]}, lambda u, v: np.array([metrics.probability_of_improvement(u, v)]),
+            reps=reps, random_state=np.random.RandomState(seed))
+    return float(p["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
+
+
+def beats(x, y, reps: int = 2000) -> tuple[int, str]:
+    """+1 (x beats y), -1 (y beats x) or 0 (undecided), and the figure that decides it."""
+    p, lo, hi = poi(x, y, reps)
+    return (1 if lo > 0.5 else -1 if hi < 0.5 else 0), f"P = {p:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def crossing(rs: list[Run], level: float) -> int | None:
+    """First episode at which the seed-mean return, averaged over SMOOTH_CROSS episodes, is
+    above ``level`` (None: never)."""
+    n = min(len(r.returns) for r in rs)
+    if n < SMOOTH_CROSS:
+        return None
+    y = np.convolve(np.mean([r.returns[:n] for r in rs], axis=0),
+                    np.ones(SMOOTH_CROSS) / SMOOTH_CROSS, mode="valid")
+    above = np.flatnonzero(y > level)
+    return int(above[0] + SMOOTH_CROSS) if above.size else None
+
+
+def variability(r: Run) -> float:
+    """Episode-to-episode variation of the second half of a run: the std of the differences
+    of consecutive returns, relative to that half's mean return (so that a method that never
+    gets going does not count as stable)."""
+    x = r.returns[len(r.returns) // 2:]
+    if len(x) <= 2 or x.mean() <= 0:
+        return float("nan") if len(x) <= 2 else float("inf")
+    return float(np.std(np.diff(x)) / x.mean())
+
+
+def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000) -> str:
+    """The paper's claims of Sec. IV-C and IV-D, each decided by the rule written beside it
+    (see the constants above); a claim whose methods have no runs is "not measured"."""
+    g, gg = by_method(sim), by_method(gap or [])
+    out = ["| claim (paper) | rule | verdict | the figures that decide it |", "|---|---|---|---|"]
+
+    def row(claim, rule, verdict, figures):
+        out.append(f"| {claim} | {rule} | {verdict} | {figures} |")
+
+    def missing(groups, *ms):
+        return [m for m in ms if m not in groups]
+
+    verdicts = {2: "reproduced", 1: "partly", 0: "not reproduced"}
+    # 1. PPO improves little, with or without residual
+    rule = "PPO and PPO (Residual) do not beat MPPI, and gain under 150 from first to last 20"
+    if miss := missing(g, "ppo", "ppo-residual", "mppi"):
+        row("PPO improves little with or without residual", rule, "not measured",
+            f"no runs of {', '.join(miss)}")
+    else:
+        ok, figs = 0, []
+        for m in ("ppo", "ppo-residual"):
+            b, f = beats(g[m], g["mppi"], reps)
+            gain = np.mean([r.returns[-LAST:].mean() - r.returns[:LAST].mean() for r in g[m]])
+            ok += b <= 0 and gain < 150
+            figs.append(f"{m}: vs MPPI {f}, gain {gain:.0f}")
+        row("PPO improves little with or without residual", rule,
+            verdicts[ok], "; ".join(figs))
+    # 2. SAC and TD-MPC2 surpass MPPI after about 100 episodes
+    rule = (f"beats MPPI at the end and the {SMOOTH_CROSS}-episode mean first exceeds MPPI's "
+            f"mean return between episodes {SURPASS_WINDOW[0]} and {SURPASS_WINDOW[1]}")
+    claim = "SAC and TD-MPC2 surpass MPPI after about 100 episodes"
+    have = [m for m in ("sac", "tdmpc2") if m in g]
+    if "mppi" not in g or not have:
+        row(claim, rule, "not measured", "no runs of " + ", ".join(missing(g, "sac", "tdmpc2", "mppi")))
+    else:
+        level = np.mean([r.returns.mean() for r in g["mppi"]])
+        ok, figs = 0, []
+        for m in have:
+            b, f = beats(g[m], g["mppi"], reps)
+            c = crossing(g[m], level)
+            ok += b > 0 and c is not None and SURPASS_WINDOW[0] <= c <= SURPASS_WINDOW[1]
+            figs.append(f"{m}: vs MPPI {f}, crosses {level:.0f} at episode {c}")
+        verdict = verdicts[ok] if len(have) == 2 else (
+            f"{'reproduced' if ok else 'not reproduced'} for {have[0]} "
+            f"({missing(g, 'sac', 'tdmpc2')[0]} not measured)")
+        row(claim, rule, verdict, "; ".join(figs))
+    # 3. SAC (Residual) is the most stable and the highest at the end
+    learners = [m for m in g if m != "mppi"]
+    claim, rule = ("SAC (Residual) is most stable and highest at the end",
+                   "highest last-20 mean of the learners, and the least episode-to-episode "
+                   "variation (std of consecutive differences over the mean, second half)")
+    if "sac-residual" not in g or len(learners) < 2:
+        row(claim, rule, "not measured", "no runs of sac-residual or of another learner")
+    else:
+        final = {m: np.mean([r.returns[-LAST:].mean() for r in g[m]]) for m in learners}
+        var = {m: np.mean([variability(r) for r in g[m]]) for m in learners}
+        ok = (max(final, key=final.get) == "sac-residual") + (min(var, key=var.get) == "sac-residual")
+        row(claim, rule, verdicts[ok] + ("" if "tdmpc2" in g else " (without TD-MPC2)"),
+            "last 20: " + ", ".join(f"{m} {v:.0f}" for m, v in final.items())
+            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()))
+    # 4. TD-MPC2 has higher peaks and larger episode-to-episode variance
+    claim, rule = ("TD-MPC2 has higher peaks and larger episode-to-episode variance",
+                   "highest per-seed peak return (mean over seeds) and the largest variation")
+    if "tdmpc2" not in g or len(learners) < 2:
+        row(claim, rule, "not measured", "no runs of tdmpc2")
+    else:
+        peak = {m: np.mean([r.returns.max() for r in g[m]]) for m in learners}
+        var = {m: np.mean([variability(r) for r in g[m]]) for m in learners}
+        ok = (max(peak, key=peak.get) == "tdmpc2") + (max(var, key=var.get) == "tdmpc2")
+        row(claim, rule, verdicts[ok], "peak: " + ", ".join(f"{m} {v:.0f}" for m, v in peak.items())
+            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()))
+    # 5-7: the real world, proxied by the sim-to-real gap setting
+    claim, rule = ("real world: only TD-MPC2 beats MPPI",
+                   "in the gap setting TD-MPC2 beats MPPI and no other learner does")
+    gl = [m for m in gg if m != "mppi"]
+    if miss := missing(gg, "tdmpc2", "mppi"):
+        row(claim, rule, "not measured", f"no gap runs of {', '.join(miss)}")
+    else:
+        res = {m: beats(gg[m], gg["mppi"], reps) for m in gl}
+        ok = 2 if res["tdmpc2"][0] > 0 and all(res[m][0] <= 0 for m in gl if m != "tdmpc2") \
+            else 1 if res["tdmpc2"][0] > 0 else 0
+        row(claim, rule, verdicts[ok], "; ".join(f"{m}: {f}" for m, (_, f) in res.items()))
+    claim = "real world: SAC becomes conservative, barely moving or oscillating"
+    rule = (f"in the gap setting over the last {LAST} episodes, SAC has more than "
+            f"{SLOW_SHARE:.0%} of its steps below 0.3 m/s or {FLIPS_PER_100:.0f}+ speed-command "
+            f"sign changes per 100 steps (partly: more of either than in the plain sim)")
+    if "sac" not in gg:
+        row(claim, rule, "not measured", "no gap runs of sac")
+    else:
+        def measures(rs):
+            slow = np.mean([last_mean(r.slow_share) for r in rs])
+            flips = np.mean([100 * r.sign_changes[-LAST:].sum() / max(r.lengths[-LAST:].sum(), 1)
+                             if len(r.sign_changes) else np.nan for r in rs])
+            return slow, flips
+        slow, flips = measures(gg["sac"])
+        ps, pf = measures(g["sac"]) if "sac" in g else (np.nan, np.nan)
+        ok = 2 if slow > SLOW_SHARE or flips >= FLIPS_PER_100 else \
+            1 if slow > ps or flips > pf else 0
+        row(claim, rule, verdicts[ok], f"gap: {slow:.0%} slow, {flips:.1f} flips / 100 steps; "
+            f"plain: {ps:.0%} slow, {pf:.1f} flips / 100 steps")
+    claim, rule = ("real world: residual learning helps little",
+                   "in the gap setting no residual variant beats its plain one")
+    pairs = [m for m in ("ppo", "sac", "tdmpc2") if m in gg and f"{m}-residual" in gg]
+    if not pairs:
+        row(claim, rule, "not measured", "no gap runs of a method and its residual variant")
+    else:
+        res = {m: beats(gg[f"{m}-residual"], gg[m], reps) for m in pairs}
+        helps = sum(b > 0 for b, _ in res.values())
+        ok = 2 if helps == 0 else 1 if helps < len(pairs) else 0
+        row(claim, rule, verdicts[ok] + ("" if len(pairs) == 3 else
+                                         f" ({', '.join(pairs)} only)"),
+            "; ".join(f"{m}-residual vs {m}: {f}" for m, (_, f) in res.items()))
+    return "\n".join(out) + "\n"
 
 
 def save(fig, path: str) -> None:
@@ -222,6 +447,47 @@ def plot_paths(run: Run, title: str, path: str, radius: float, per_panel: int = 
     return True
 
 
+CONTROL_DT = 0.02  # s per step (envs.sim.CONTROL_DT, the paper's 20 ms)
+FIG1_METHODS = ("ppo", "sac", "tdmpc2")  # the paper's Fig. 1: without residual
+
+
+def episodes_after(r: Run, minutes: float, n: int) -> np.ndarray:
+    """Indices of the first ``n`` episodes that start after ``minutes`` of driving."""
+    return np.flatnonzero(r.driven_before * CONTROL_DT / 60 >= minutes)[:n]
+
+
+def plot_paths_by_time(groups: dict[str, list[Run]], title: str, path: str, radius: float,
+                       minutes=(0, 15, 30), per_panel: int = 3) -> bool:
+    """Fig. 1: the driving paths of PPO, SAC and TD-MPC2 (the first seed of each) at the start
+    and after 15 and 30 minutes of driving time (episodes and resets, 20 ms a step): the
+    ``per_panel`` episodes that start first at or after each mark."""
+    import matplotlib.pyplot as plt
+    rows = [(m, min(groups[m], key=lambda r: r.seed)) for m in FIG1_METHODS if m in groups]
+    rows = [(m, r) for m, r in rows if path_files(r.folder) and len(r.driven_before)]
+    if not rows:
+        return False
+    fig, axes = plt.subplots(len(rows), len(minutes), figsize=(3.6 * len(minutes),
+                                                                3.6 * len(rows)), squeeze=False)
+    for (m, r), line in zip(rows, axes):
+        t_min = r.driven_before * CONTROL_DT / 60
+        for ax, mark in zip(line, minutes):
+            arena(ax, radius)
+            eps = episodes_after(r, mark, per_panel)
+            files = [f for f in (os.path.join(r.folder, "paths", f"episode_{i + 1:04d}.npy")
+                                 for i in eps) if os.path.isfile(f)]
+            if not files:
+                ax.set_title(f"{m}, seed {r.seed}: {mark} min not reached\n(the run drove "
+                             f"{t_min[-1]:.0f} min)", fontsize=9)
+                continue
+            draw_paths(ax, files)
+            ax.set_title(f"{m}, seed {r.seed}: after {mark} min\nepisodes {eps[0] + 1}-"
+                         f"{eps[len(files) - 1] + 1}, return {r.returns[eps].mean():.0f}",
+                         fontsize=9)
+    fig.suptitle(f"{title}: driving paths by driving time (x = end of episode)")
+    save(fig, path)
+    return True
+
+
 def plot_eval(run: Run, mppi: Run | None, title: str, path: str, radius: float,
               n: int = 5) -> bool:
     """Fig. 5: a trained policy at inference (--eval-checkpoint) against the MPPI baseline."""
@@ -230,15 +496,23 @@ def plot_eval(run: Run, mppi: Run | None, title: str, path: str, radius: float,
     files = path_files(ev)
     if not files:
         return False
-    rets = [e.value for e in scalars(ev).get("eval/episodic_return", [])]
-    panels = [(f"{run.method} (trained, deterministic)", files[:n], rets)]
+    ev_s = scalars(ev)
+    rets = [e.value for e in ev_s.get("eval/episodic_return", [])]
+    lens = [e.value for e in ev_s.get("eval/episodic_length", [])]
+    # an episode shorter than the time limit ended in a wall contact (the sim has no other
+    # early end)
+    contacts = sum(v < EPISODE_STEPS for v in lens)
+    panels = [(f"{run.method} (trained, deterministic)", files[:n], rets, contacts)]
     if mppi is not None:
-        panels.append(("MPPI baseline", path_files(mppi.folder)[-n:], list(mppi.returns[-n:])))
+        last = mppi.lengths[-n:] if len(mppi.lengths) else np.zeros(0)
+        panels.append(("MPPI baseline", path_files(mppi.folder)[-n:], list(mppi.returns[-n:]),
+                       int((last < EPISODE_STEPS).sum())))
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2), squeeze=False)
-    for ax, (name, fs, r) in zip(axes[0], panels):
+    for ax, (name, fs, r, hits) in zip(axes[0], panels):
         arena(ax, radius)
         draw_paths(ax, fs)
-        ax.set_title(f"{name}\nmean return {np.mean(r):.0f} over {len(r)} episodes", fontsize=9)
+        ax.set_title(f"{name}\nmean return {np.mean(r):.0f} over {len(r)} episodes, "
+                     f"{hits} wall contacts", fontsize=9)
     fig.suptitle(f"{title}: inference, {len(files[:n])} episodes each")
     save(fig, path)
     return True
@@ -267,6 +541,23 @@ def plot_comparison(sweeps: dict[str, list[Run]], path: str) -> None:
     save(fig, path)
 
 
+def write_blocks(path: str, blocks: dict[str, str]) -> int:
+    """Replace the text between '<!-- plot:NAME -->' and '<!-- /plot:NAME -->' in a file by
+    blocks[NAME] (so the README's numbers come from this tool, not from typing)."""
+    text = open(path).read()
+    n = 0
+    for name, body in blocks.items():
+        start, end = f"<!-- plot:{name} -->", f"<!-- /plot:{name} -->"
+        i, j = text.find(start), text.find(end)
+        if i < 0 or j < i:
+            continue
+        text = text[:i + len(start)] + "\n" + body.rstrip("\n") + "\n" + text[j:]
+        n += 1
+    with open(path, "w") as f:
+        f.write(text)
+    return n
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("sweeps", nargs="+", help="sweep folders written by tools/sweep.py")
@@ -278,6 +569,13 @@ def main(argv=None) -> int:
     p.add_argument("--smooth", type=int, default=5, help="moving-average window of Fig. 3")
     p.add_argument("--bootstrap-reps", type=int, default=10000,
                    help="bootstrap resamples of the confidence intervals (NAME_stats.md)")
+    p.add_argument("--claims", action="store_true",
+                   help="also claims.md: the paper's claims decided from the first sweep (the "
+                        "plain sim) and the second (the sim-to-real gap setting), if given")
+    p.add_argument("--readme", default=None, metavar="FILE",
+                   help="also write the tables into FILE between its '<!-- plot:NAME -->' and "
+                        "'<!-- /plot:NAME -->' markers (NAME: stats_SWEEP, driving_SWEEP, "
+                        "claims); markers it lacks are left alone")
     a = p.parse_args(argv)
     if a.wall_radius is None:
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -285,13 +583,15 @@ def main(argv=None) -> int:
         a.wall_radius = EnvConfig().wall_radius
     if a.bootstrap_reps < 1 or a.smooth < 1:
         sys.exit("error: --bootstrap-reps and --smooth must be >= 1")
+    if a.readme and not os.path.isfile(a.readme):
+        sys.exit(f"error: --readme {a.readme}: no such file")
     for s in a.sweeps:
         if not os.path.isdir(s):
             sys.exit(f"error: {s} is not a folder")
     import matplotlib
     matplotlib.use("Agg")
     os.makedirs(a.out, exist_ok=True)
-    loaded = {}
+    loaded, blocks = {}, {}
     for s in a.sweeps:
         name = os.path.basename(os.path.normpath(s))
         runs = load_sweep(s, a.partial)
@@ -306,8 +606,15 @@ def main(argv=None) -> int:
         print(st)
         with open(os.path.join(a.out, f"{name}_stats.md"), "w") as f:
             f.write(st)
+        dr = driving_table(runs, name)
+        print(dr)
+        with open(os.path.join(a.out, f"{name}_driving.md"), "w") as f:
+            f.write(dr)
+        blocks[f"stats_{name}"], blocks[f"driving_{name}"] = st, dr
         plot_returns(runs, name, os.path.join(a.out, f"{name}_returns.png"), a.smooth)
         groups = by_method(runs)
+        plot_paths_by_time(groups, name, os.path.join(a.out, f"{name}_fig1_paths.png"),
+                           a.wall_radius)
         mppi = groups.get("mppi", [None])[0]
         for m, rs in groups.items():
             first = min(rs, key=lambda r: r.seed)
@@ -319,6 +626,18 @@ def main(argv=None) -> int:
                     break
     if len(loaded) > 1:
         plot_comparison(loaded, os.path.join(a.out, "gap_comparison.png"))
+    if a.claims:
+        sweeps = list(loaded.values())
+        cl = (f"Claims decided from {' and '.join(loaded)} (the rules: tools/plot.py, "
+              f"claims_table)\n\n" + claims_table(sweeps[0], sweeps[1] if len(sweeps) > 1 else None,
+                                               min(a.bootstrap_reps, 2000)))
+        print(cl)
+        with open(os.path.join(a.out, "claims.md"), "w") as f:
+            f.write(cl)
+        blocks["claims"] = cl
+    if a.readme:
+        n = write_blocks(a.readme, blocks)
+        print(f"{a.readme}: {n} marked block(s) rewritten")
     print(f"wrote {len(os.listdir(a.out))} files to {a.out}")
     return 0
 

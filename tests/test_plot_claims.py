@@ -1,0 +1,126 @@
+"""tools/plot.py's study tables on hand-made runs: the driving measures (Sec. IV-D's failure
+modes), the driving-time bookkeeping of Fig. 1, the claim table's decision rules and the README
+blocks it writes."""
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+spec = importlib.util.spec_from_file_location("plot", os.path.join(REPO, "tools", "plot.py"))
+plot = sys.modules.get("plot")
+if plot is None:
+    plot = importlib.util.module_from_spec(spec)
+    sys.modules["plot"] = plot  # its dataclasses look their module up
+    spec.loader.exec_module(plot)
+
+
+def curve(method, seed, returns, **kw):
+    returns = np.asarray(returns, dtype=float)
+    return plot.Run(method, seed, "", returns, np.arange(1, len(returns) + 1), 0, 1.0, 0, **kw)
+
+
+def rows(md):
+    return {l.split("|")[1].strip(): [c.strip() for c in l.split("|")[1:-1]]
+            for l in md.splitlines() if l.startswith("| ") and not l.startswith("| method")
+            and not l.startswith("| claim")}
+
+
+def test_driven_before_counts_earlier_episodes_and_their_resets():
+    # episodes of 10, 20 and 5 steps ending at global steps 10, 30, 35; the reset after the
+    # first took 4 steps (logged at step 10), the one after the second 6 (at step 30)
+    got = plot.driven_before(np.array([10, 30, 35]), np.array([10, 20, 5]), [(10, 4), (30, 6)])
+    assert got.tolist() == [0, 14, 40]
+    assert plot.driven_before(np.array([10]), np.zeros(0), []).size == 0  # no lengths logged
+
+
+def test_fig1_picks_the_episodes_that_start_after_15_and_30_minutes():
+    # 15 min at 20 ms a step = 45000 steps
+    r = curve("sac", 1, np.ones(5), driven_before=np.array([0, 44999, 45000, 45010, 90000]))
+    assert plot.episodes_after(r, 0, 2).tolist() == [0, 1]
+    assert plot.episodes_after(r, 15, 3).tolist() == [2, 3, 4]
+    assert plot.episodes_after(r, 30, 3).tolist() == [4]
+    assert plot.episodes_after(r, 31, 3).size == 0
+
+
+def test_driving_table_by_hand():
+    n = 25  # the first 5 episodes are outside the last 20 and must not count
+    kw = lambda slow, flips, speed: dict(  # noqa: E731
+        slow_share=np.r_[np.ones(5), np.full(20, slow)],
+        sign_changes=np.r_[np.full(5, 99.0), np.full(20, flips)],
+        mean_speed=np.r_[np.zeros(5), np.full(20, speed)], lengths=np.full(n, 200.0))
+    a = curve("sac", 1, np.r_[np.zeros(5), np.full(20, 100.0)], **kw(0.1, 4.0, 2.0))
+    b = curve("sac", 2, np.r_[np.zeros(5), np.full(20, 300.0)], **kw(0.3, 8.0, 1.0))
+    row = rows(plot.driving_table([a, b], "t"))["sac"]
+    # return 200 ± 100; speed 1.5 ± 0.5; slow 20% ± 10; flips 6 ± 2 per episode, 3 ± 1 per 100
+    assert row[1:] == ["1,2", "200 ± 100", "1.50 ± 0.50", "20 ± 10%", "6.0 ± 2.0", "3.0 ± 1.0"]
+
+
+def study(sac_cross=100, ppo_level=50.0, n=200, seeds=(1, 2, 3, 4, 5)):
+    """MPPI flat at 500; SAC rising from 0 to 1000, crossing 500 at about ``sac_cross``; PPO
+    and PPO (Residual) flat at ``ppo_level``; SAC (Residual) flat at 1200 with little noise."""
+    rng = np.random.default_rng(0)
+    runs = []
+    for s in seeds:
+        e = np.arange(n)
+        runs.append(curve("mppi", s, 500 + rng.normal(0, 5, n)))
+        runs.append(curve("sac", s, np.clip((e - sac_cross) * 10 + 500, 0, 1000)
+                          + rng.normal(0, 5, n)))
+        runs.append(curve("ppo", s, ppo_level + rng.normal(0, 5, n)))
+        runs.append(curve("ppo-residual", s, ppo_level + rng.normal(0, 5, n)))
+        runs.append(curve("sac-residual", s, 1200 + rng.normal(0, 5, n)))
+    return runs
+
+
+def verdicts(md):
+    return {l.split("|")[1].strip(): l.split("|")[3].strip() for l in md.splitlines()
+            if l.startswith("| ") and not l.startswith("| claim")}
+
+
+def test_claims_follow_their_rules():
+    v = verdicts(plot.claims_table(study(), reps=200))
+    assert v["PPO improves little with or without residual"] == "reproduced"
+    assert v["SAC and TD-MPC2 surpass MPPI after about 100 episodes"] == \
+        "reproduced for sac (tdmpc2 not measured)"
+    assert v["SAC (Residual) is most stable and highest at the end"] == \
+        "reproduced (without TD-MPC2)"
+    assert v["TD-MPC2 has higher peaks and larger episode-to-episode variance"] == "not measured"
+    assert v["real world: only TD-MPC2 beats MPPI"] == "not measured"  # no gap sweep
+    # SAC crossing at episode 20 is not "after about 100"; PPO above MPPI does not "improve
+    # little"
+    v = verdicts(plot.claims_table(study(sac_cross=20, ppo_level=800.0), reps=200))
+    assert v["SAC and TD-MPC2 surpass MPPI after about 100 episodes"].startswith("not reproduced")
+    assert v["PPO improves little with or without residual"] == "not reproduced"
+
+
+def test_real_world_claims_from_the_gap_sweep():
+    plain = study()
+    gap = study(ppo_level=50.0)
+    slow = dict(slow_share=np.full(200, 0.6), sign_changes=np.zeros(200),
+                lengths=np.full(200, 100.0))
+    gap = [curve(r.method, r.seed, r.returns, **slow) if r.method == "sac" else r for r in gap]
+    v = verdicts(plot.claims_table(plain, gap, reps=200))
+    # SAC beats MPPI in this gap sweep and there is no TD-MPC2: "only TD-MPC2" is not measured
+    assert v["real world: only TD-MPC2 beats MPPI"] == "not measured"
+    assert v["real world: SAC becomes conservative, barely moving or oscillating"] == "reproduced"
+    # SAC (Residual) at 1200 beats SAC, PPO (Residual) ties PPO: one of the two pairs helps
+    assert v["real world: residual learning helps little"] == "partly (ppo, sac only)"
+    gap = [r for r in gap if r.method != "sac-residual"]  # PPO's pair alone: no help
+    v = verdicts(plot.claims_table(plain, gap, reps=200))
+    assert v["real world: residual learning helps little"] == "reproduced (ppo only)"
+
+
+def test_readme_blocks_are_rewritten_between_their_markers(tmp_path):
+    f = tmp_path / "README.md"
+    f.write_text("a\n<!-- plot:claims -->\nold\n<!-- /plot:claims -->\nb\n<!-- plot:x -->\nkeep\n")
+    assert plot.write_blocks(str(f), {"claims": "| new |\n", "x": "lost?", "y": "none"}) == 1
+    assert f.read_text() == ("a\n<!-- plot:claims -->\n| new |\n<!-- /plot:claims -->\nb\n"
+                             "<!-- plot:x -->\nkeep\n")  # an unclosed marker is left alone
+
+
+def test_a_missing_readme_is_one_line(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        plot.main([str(tmp_path), "--readme", str(tmp_path / "nope.md")])
+    assert str(e.value).startswith("error: --readme")
