@@ -958,3 +958,36 @@ def test_place_refills_the_observation_delay_with_its_reading():
     nxt = car.step(2.0, 0.1)
     assert nxt is not reading and nxt.stamp == pytest.approx(0.12)
     assert car.step(2.0, 0.1).stamp == pytest.approx(0.14)
+
+
+def _wedged_car():
+    """The car of the capped resets at 4.0 m (docs/calibration.md): at rest against the wall
+    with both right-hand corners on it (1 mm off), the nose along the wall."""
+    cfg = EnvConfig(wall_radius=4.0, tyre_model="saturating")
+    x, y, yaw = -3.3271, 1.9056, math.radians(240.25)
+    r = math.hypot(x, y)
+    x, y = x * (r - 0.001) / r, y * (r - 0.001) / r
+    hl, hw = P.length / 2, P.width / 2
+    c, s = math.cos(yaw), math.sin(yaw)
+    gaps = [4.0 - math.hypot(x + c * dx - s * dy, y + s * dx + c * dy)
+            for dx, dy in ((hl, -hw), (-hl, -hw))]  # the right-hand corners
+    assert all(0 < g < 0.002 for g in gaps)
+    return cfg, (x, y, yaw)
+
+
+@pytest.mark.parametrize("speed, steer, free", [
+    (1.0, 0.15, True), (1.0, 0.25, True),       # forward, moderately left: out
+    (1.0, 0.4189, False), (1.0, 0.0, False),    # full lock: the rear swings in; straight: nose in
+    (-1.0, 0.0, False), (-1.0, 0.2, False), (-1.0, -0.2, False)])  # reverse: the tail in
+def test_a_wedged_car_drives_out_only_forward_at_moderate_steering(speed, steer, free):
+    # why the reset policy can run to its cap at 4.0 m: it commands full lock or reverse here
+    cfg, (x, y, yaw) = _wedged_car()
+    car = SimCar(cfg)
+    car.start(1)
+    car.state = (x, y, steer, 0.0, yaw, 0.0, 0.0)
+    car.steer_buffer.extend([steer, steer])
+    for _ in range(50):  # 1 s
+        car.step(speed, steer)
+    px, py, _ = car.info()["pose"]
+    moved = math.hypot(px - x, py - y)
+    assert (moved > 0.5 and not car.contact) if free else (moved < 0.05 and car.contact)

@@ -69,7 +69,18 @@ def parse(argv=None) -> argparse.Namespace:
                         "held for 10 steps (a learner's warm-up: many varied crashes, each "
                         "followed by a reset, to measure the reset policy)")
     p.add_argument("--report", action="store_true", help="only write the table and figure")
+    p.add_argument("--trace", type=int, default=None, metavar="EPISODE",
+                   help="print the reset after this episode (1-based) of one cell (one radius, "
+                        "tyre and seed) tick by tick, and exit; the cell's records hold "
+                        "episode N at index N - 1")
+    p.add_argument("--trace-every", type=int, default=1, metavar="N",
+                   help="with --trace: print every N-th tick")
     a = p.parse_args(argv)
+    if a.trace is not None:
+        if a.trace < 1 or a.trace_every < 1:
+            p.error("--trace and --trace-every must be >= 1")
+        if len(a.radii) != 1 or len(a.seeds) != 1 or (a.setting == "plain" and len(a.tyres) != 1):
+            p.error("--trace replays one cell: give one --radii, one --tyres and one --seeds")
     if a.episodes < 1 or a.workers < 1:
         p.error("--episodes and --workers must be >= 1")
     a.mppi = _fields(p, "--mppi", a.mppi, "mppi", "MPPIConfig")
@@ -117,9 +128,9 @@ def random_commands(env, rng, hold: int = 10):
     return policy
 
 
-def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
-             mppi_overrides: dict, env_overrides: dict, driver: str = "mppi") -> dict:
-    """Drive ``episodes`` episodes in one arena (the baseline, or random commands); records."""
+def cell_env(setting: str, radius: float, tyre: str, seed: int, mppi_overrides: dict,
+             env_overrides: dict):
+    """The env, the baseline planner and the random commands' generator of one cell, reset."""
     import envs
     import mppi
     fields = dict(env_overrides, wall_radius=radius, tyre_model=tyre)
@@ -130,6 +141,14 @@ def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
     planner = mppi.baseline_planner(cfg, seed=seed, **mppi_overrides)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
+    return env, planner, rng
+
+
+def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
+             mppi_overrides: dict, env_overrides: dict, driver: str = "mppi") -> dict:
+    """Drive ``episodes`` episodes in one arena (the baseline, or random commands); records."""
+    import mppi
+    env, planner, rng = cell_env(setting, radius, tyre, seed, mppi_overrides, env_overrides)
     records, t0, driven = [], time.time(), 0
     for _ in range(episodes):
         # random commands start a new hold with each episode
@@ -146,6 +165,44 @@ def run_cell(setting: str, radius: float, tyre: str, seed: int, episodes: int,
             "seconds": round(time.time() - t0, 1), "driven_steps": driven,
             "commit": _commit(), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
             "records": records}
+
+
+def trace_reset(setting: str, radius: float, tyre: str, seed: int, episode: int,
+                mppi_overrides: dict, env_overrides: dict, driver: str = "mppi",
+                every: int = 1) -> list[dict]:
+    """Replay one cell up to its ``episode``-th episode (1-based, as run_cell drives it) and
+    record the reset after it tick by tick: the car's pose, its measured speed and steering,
+    I(d), whether the state is restartable, the reset policy's command and the nearest
+    return. For finding out why a reset is long or capped."""
+    import mppi
+    env, planner, rng = cell_env(setting, radius, tyre, seed, mppi_overrides, env_overrides)
+    u = env.unwrapped
+    ticks: list[dict] = []
+    plain_record = u._record
+
+    def record(phase, **tick):  # the env's own logging hook, read as it drives the reset
+        if phase in ("resume", "reset") and (phase == "resume" or len(ticks) % every == 0):
+            x, y, yaw = u.car.info().get("pose", (np.nan,) * 3)
+            with np.errstate(invalid="ignore"):
+                near = float(np.nanmin(u.reading.scan))
+            ticks.append({"tick": len(ticks), "x": round(x, 4), "y": round(y, 4),
+                          "yaw_deg": round(float(np.degrees(yaw)) % 360, 2),
+                          "speed": round(u.reading.speed, 3),
+                          "steering": round(u.reading.steering, 3), "collision": u.collision,
+                          "restartable": u.restartable(),
+                          "command": [round(float(c), 3) for c in u.base_action],
+                          "nearest": round(near, 3)})
+        elif phase == "reset":
+            ticks.append(None)  # counted, not kept
+        return plain_record(phase, **tick)
+
+    for k in range(1, episode + 1):
+        mppi.drive_episode(env, planner if driver == "mppi" else random_commands(env, rng))
+        if k == episode:
+            u._record = record
+        env.reset()
+    env.close()
+    return [t for t in ticks if t is not None]
 
 
 def _commit() -> str:
@@ -409,6 +466,12 @@ def main(argv=None) -> int:
         print(text)
         return 0
     a = parse(argv)
+    if a.trace is not None:
+        ticks = trace_reset(a.setting, a.radii[0], a.tyres[0], a.seeds[0], a.trace, a.mppi,
+                            a.env, a.driver, a.trace_every)
+        for t in ticks:
+            print(json.dumps(t))
+        return 0
     os.makedirs(os.path.join(a.out, "cells"), exist_ok=True)
     if not a.report:
         cells = [(a.setting, r, t, s) for s in a.seeds for t in a.tyres for r in a.radii]

@@ -66,6 +66,13 @@ TARGETS = {
     # all of tests/test_mdp.py but gymnasium's env checker (it drives the real MPPI base policy);
     # the render tests stay in (a frame takes milliseconds): they alone call render
     "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker"], None),
+    # the run log (ticklog.py: the ROS 2 message encoders, the MCAP writer and reader) with its
+    # fast tests; not the 5 s test that drives the real MPPI through a whole log
+    "ticklog": ("envs/ticklog.py", ["tests/test_ticklog.py", "-k", "not mppi_log_ticks"], None),
+    # the frame of render_mode="rgb_array" (the render tests of tests/test_mdp.py)
+    "render": ("envs/render.py", ["tests/test_mdp.py", "-k", "render"], None),
+    # the joystick event codec and reader thread (its tests on a pseudo-terminal)
+    "gamepad": ("hardware/gamepad.py", ["tests/test_car.py", "-k", "joystick or gamepad"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
