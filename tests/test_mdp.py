@@ -659,23 +659,24 @@ def test_render_draws_the_trail_behind_the_car_and_the_car_red_in_a_contact():
 
 
 def test_episode_stats_count_slow_steps_and_speed_command_sign_changes_by_hand():
-    # measured speeds 0.1, 0.3 (not below 0.3), -0.2, 1.0, 0.25, 2.0 (in collision: the end);
-    # commanded speeds -1, +0.05 (the dead band's edge: a direction), -1, +1, +0.02 (inside
-    # the dead band: keeps +), -1
-    speeds = [0.1, 0.3, -0.2, 1.0, 0.25, 2.0]
-    car = ScriptedCar(reading(0.5), [reading(v, hit=(k == 5)) for k, v in enumerate(speeds)]
+    # measured speeds 0.1, 0.3 (not below 0.3), -0.2, 1.0, 0.25, 0.5, 2.0 (in collision: the
+    # end); commanded speeds -1, +0.05 (the dead band's edge: a direction), -1, +0.02 (inside
+    # the dead band: no direction, the - goes on), -0.5, +1, -1
+    speeds = [0.1, 0.3, -0.2, 1.0, 0.25, 0.5, 2.0]
+    commands = [-1.0, 0.05, -1.0, 0.02, -0.5, 1.0, -1.0]
+    car = ScriptedCar(reading(0.5), [reading(v, hit=(k == 6)) for k, v in enumerate(speeds)]
                       + [reading(0.2, hit=True)], resume=reading(0.0))
     env = scripted_env(car)
     env.reset(seed=0)
-    for cmd in (-1.0, 0.05, -1.0, 1.0, 0.02):
+    for cmd in commands[:-1]:
         *_, info = env.step(np.array([cmd, 0.0]))
         assert "episode_stats" not in info  # only on the episode's last step
-    _, _, terminated, _, info = env.step(np.array([-1.0, 0.0]))
+    _, _, terminated, _, info = env.step(np.array([commands[-1], 0.0]))
     assert terminated
-    # slow: |v| < 0.3 on 3 of 6 steps; signs - + - + (+) -: four changes
+    # slow: |v| < 0.3 on 3 of 7 steps; directions - + - (none) - + -: four changes
     assert info["episode_stats"] == pytest.approx(
-        {"mean_speed": 3.45 / 6, "slow_share": 0.5, "speed_sign_changes": 4})
-    assert [c[0] for c in car.commands] == pytest.approx([-1.0, 0.05, -1.0, 1.0, 0.02, -1.0])
+        {"mean_speed": 3.95 / 7, "slow_share": 3 / 7, "speed_sign_changes": 4})
+    assert [c[0] for c in car.commands] == pytest.approx(commands)
     env.reset()  # the next episode counts from zero
     assert env.episode_stats() == {"mean_speed": 0.0, "slow_share": 0.0, "speed_sign_changes": 0}
     # a one-step episode: its own speed, and a first command has nothing to change from

@@ -71,6 +71,13 @@ TARGETS = {
     "ticklog": ("envs/ticklog.py", ["tests/test_ticklog.py", "-k", "not mppi_log_ticks"], None),
     # the frame of render_mode="rgb_array" (the render tests of tests/test_mdp.py)
     "render": ("envs/render.py", ["tests/test_mdp.py", "-k", "render"], None),
+    # the package's front door (make, base_policy, indicator, the printed and logged strings)
+    "envs_init": ("envs/__init__.py", ["tests/test_envs_api.py"], None),
+    # the real car's settings and what a resumed run takes from the command line (no device:
+    # make_real_car's connect is hardware/car.py, which runs against emulated devices)
+    "real": ("envs/real.py", ["tests/test_real_config.py", "tests/test_car.py", "-k",
+                              "accepted or refused or negative or command_box or given_flags "
+                              "or resume_takes"], None),
     # the joystick event codec and reader thread (its tests on a pseudo-terminal)
     "gamepad": ("hardware/gamepad.py", ["tests/test_car.py", "-k", "joystick or gamepad"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",

@@ -1,0 +1,93 @@
+"""envs/__init__.py, the package's front door: what make() builds from a config, the base
+policy's settings, I(d)'s margin, the ids, and the strings every script prints or logs."""
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+import mppi
+from envs import EnvConfig
+
+
+def test_ids_and_registration():
+    assert envs.env_id() == envs.env_id(False) == "ResetFreeRacing-v0"
+    assert envs.env_id(True) == "ResetFreeRacingReal-v0"
+    assert gym.spec("ResetFreeRacing-v0").entry_point == "envs:make"
+
+
+def test_the_base_policy_takes_the_env_s_settings_and_the_overrides():
+    cfg = EnvConfig(base_temperature=0.004, base_samples=256, speed_min=-0.5, speed_max=2.5,
+                    steer_max=0.3, collision_margin=0.07)
+    c = envs.base_policy(cfg, w_clear=0.0, horizon=7).cfg
+    assert (c.temperature, c.num_samples, c.speed_min, c.speed_max, c.steer_max,
+            c.collision_margin, c.w_clear, c.horizon) == (0.004, 256, -0.5, 2.5, 0.3, 0.07, 0.0, 7)
+    d = envs.base_policy(EnvConfig()).cfg  # the paper's base / reset policy temperature
+    assert (d.temperature, d.w_clear) == (EnvConfig().base_temperature, mppi.MPPIConfig().w_clear)
+
+
+def test_the_indicator_uses_the_configured_margin():
+    # one return 0.23 m to the left of the LiDAR (beam 900 is +90 degrees), 0.251 m from the
+    # centre of gravity 0.10 m behind it: inside the capsule's middle circle (radius half the
+    # width + margin) with a 10 cm margin (0.255 m), outside with 5 cm (0.205 m)
+    scan = np.full(1081, 10.0)
+    scan[900] = 0.23
+    assert envs.indicator(EnvConfig(collision_margin=0.10))(scan)
+    assert not envs.indicator(EnvConfig(collision_margin=0.05))(scan)
+
+
+class Fixed:
+    def __call__(self, reading):
+        return np.array([1.0, 0.0])
+
+    def seed(self, seed):
+        pass
+
+
+def test_make_builds_the_simulated_env_from_the_config():
+    cfg = EnvConfig(wall_radius=3.5, inner_radius=1.0, residual_scale=0.5)
+    base = Fixed()
+    env = envs.make(cfg, residual=True, base=base, render_mode="rgb_array")
+    assert isinstance(env, envs.ResetFreeEnv) and isinstance(env.car, envs.SimCar)
+    assert env.arena == (3.5, 1.0) and env.base_policy is base and env.w_b == 1.0
+    assert env.car.cfg.wall_radius == 3.5 and env.render_mode == "rgb_array"
+    half = 0.5 * (np.array([cfg.speed_max, cfg.steer_max])
+                  - np.array([cfg.speed_min, -cfg.steer_max])) / 2
+    assert np.allclose(env.action_space.high, half)
+    plain = envs.make(base=base)  # the default config, full commands, no residual
+    assert plain.cfg == EnvConfig() and plain.w_b == 0.0
+    assert np.allclose(plain.action_space.low, [EnvConfig().speed_min, -EnvConfig().steer_max])
+    assert isinstance(envs.make().base_policy, mppi.MPPI)  # the MPPI base policy by default
+    with pytest.raises(ValueError, match="wall-radius"):
+        envs.make(EnvConfig(wall_radius=0.1), base=base)
+
+
+def test_video_every_n_episodes():
+    env = envs.record_video(envs.make(base=Fixed(), render_mode="rgb_array"), "/tmp/unused", 25)
+    assert [env.episode_trigger(e) for e in (0, 1, 24, 25, 50)] == [True, False, False, True,
+                                                                     True]
+
+
+def test_the_output_line():
+    assert envs.output_line("runs/x") == \
+        "output in runs/x/: TensorBoard event files, paths/ (episode trajectories)"
+    assert envs.output_line("runs/x", checkpoint=True, videos=True) == (
+        "output in runs/x/: TensorBoard event files, paths/ (episode trajectories), "
+        "checkpoint.pt, videos/")
+    assert envs.output_line("r", videos=True).endswith("trajectories), videos/")
+
+
+def test_hparams_table_flattens_nested_configs_as_tyro_spells_them():
+    @dataclass
+    class Inner:
+        mu: float = 0.25
+
+    @dataclass
+    class Args:
+        seed: int = 1
+        env: Inner = field(default_factory=Inner)
+        name: str = "sac"
+
+    assert envs.hparams_table(Args()) == \
+        "|param|value|\n|-|-|\n|seed|1|\n|env.mu|0.25|\n|name|sac|"
