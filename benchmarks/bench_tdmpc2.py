@@ -60,9 +60,32 @@ class Args:
     """episodes of the projected run (the paper's budget)"""
     episode_length: int = 400
     """mean episode length of the projected run, in steps"""
+    set: list[str] = field(default_factory=list)
+    """tdmpc2.py settings for the planning, update and projected-run figures, as FIELD=VALUE
+    (e.g. --set batch_size=64 num_samples=128 num_elites=16 num_pi_trajs=6): the cost of a
+    reduced configuration"""
     track_updates: int = 0
     """also: this many fp32 and bf16 updates from the same initialisation on the same fixed
     batches (the 1st --sizes preset), and how far the bf16 losses stray from the fp32 ones"""
+
+
+def preset(args, size: int) -> "tdmpc2.Args":
+    """tdmpc2.py's Args at one model preset with the --set overrides, validated."""
+    fields = {f.name: f for f in tdmpc2.dataclasses.fields(tdmpc2.Args)}
+    kw = {}
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            sys.exit(f"error: --set {item!r}: expected FIELD=VALUE with FIELD one of "
+                     f"tdmpc2.py's Args fields")
+        kind = type(getattr(tdmpc2.Args(), name))
+        try:
+            kw[name] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        except ValueError:
+            sys.exit(f"error: --set {item!r}: {value!r} is not a {kind.__name__}")
+    a = tdmpc2.Args(model_size=size, **kw)
+    tdmpc2.validate(a)
+    return a
 
 
 def sync(device):
@@ -163,8 +186,7 @@ def main() -> None:
         times, weights = {}, None  # precision -> (plan, update) median CPU seconds
         for prec in precisions:
             times[prec], weights = measure(args, size, prec, device, obs, weights, rate)
-        a = tdmpc2.Args(model_size=size)
-        tdmpc2.validate(a)
+        a = preset(args, size)
         steps = args.episodes * args.episode_length
         plans = max(steps - a.seed_steps, 0)  # the warm-up drives randomly
         print(f"  projected {args.episodes} episodes x {args.episode_length} steps = {steps:,} "
@@ -208,8 +230,7 @@ def measure(args, size, prec, device, obs, weights, rate):
     """One preset at one precision: planning, update and the deadline mode. Returns the median
     CPU seconds of (planning, update) and the weights used (shared by the next precision)."""
     bf16 = prec == "bf16"
-    a = tdmpc2.Args(model_size=size)
-    tdmpc2.validate(a)
+    a = preset(args, size)
     a.bf16 = bf16  # set after validate: the units were checked above
     agent = tdmpc2.TDMPC2(OBS_DIM, ACT_DIM, a, device)
     if weights is not None:
@@ -217,7 +238,8 @@ def measure(args, size, prec, device, obs, weights, rate):
     weights = copy.deepcopy(agent.model.state_dict())
     n_params = sum(p.numel() for p in agent.model.parameters() if p.requires_grad)
     print(f"\n--model-size {size}, {prec}: {n_params / 1e6:.2f}M learnable parameters "
-          f"(enc {a.enc_dim}, mlp {a.mlp_dim}, latent {a.latent_dim}, {a.num_q} Qs)")
+          f"(enc {a.enc_dim}, mlp {a.mlp_dim}, latent {a.latent_dim}, {a.num_q} Qs)"
+          + (f", --set {' '.join(args.set)}" if args.set else ""))
 
     def plan():
         agent.plan(obs, t0=False, eval_mode=False)

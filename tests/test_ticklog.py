@@ -326,3 +326,92 @@ def test_a_failing_disk_stops_the_log_with_one_warning_and_the_run_goes_on(tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "stopped" in err[0] and "No space left" in err[0]
     assert log.error is not None and not log._thread.is_alive()
+
+
+class Counting:
+    """A car whose ``overruns`` counter (the real car's missed ticks) the test sets."""
+
+    def __init__(self, overruns):
+        self.overruns = overruns
+
+
+def test_record_writes_every_field_by_hand(tmp_path):
+    """TickLog.record on hand-made readings and times: the timing fields, the overrun rule
+    (the loop's own gap, or the real car's counter once it has one), the command stamp, the
+    episode count, the car clock's restart, the gamepad flags and the events."""
+    P = ticklog.PERIOD
+
+    def r(stamp, speed=1.0):
+        return envs.Reading(speed=speed, steering=0.1, yaw_rate=0.2, accel_x=0.3, accel_y=0.4,
+                            scan=np.full(1081, 2.0), stamp=stamp)
+
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"), {"who": "test"})
+    cmd = dict(applied=(1.0, 0.1), base=(0.5, 0.0), learner=(0.5, 0.1))
+    log.record("start", r(0.0), False, sent=10.0, arrived=10.0)
+    log.record("learner", r(0.02), False, sent=10.005, arrived=10.021, override=True,
+               reward=0.7, episode_step=1, info={"deadman": True, "takeover": False}, **cmd)
+    log.record("learner", r(0.04), True, sent=10.050, arrived=10.061, terminated=True,
+               episode_step=2, info={"deadman": False, "takeover": True}, nonfinite=True, **cmd)
+    log.record("resume", r(0.0), True, sent=10.07, arrived=10.07)  # the car's clock restarted
+    log.record("reset", r(0.02), True, sent=10.08, arrived=10.09, car=Counting(3),
+               applied=(-0.5, 0.0), base=(-0.5, 0.0))
+    log.record("reset", r(0.04), False, sent=10.095, arrived=10.11, car=Counting(4),
+               applied=(-0.5, 0.0), base=(-0.5, 0.0))
+    log.record("reset", r(0.06), False, sent=10.16, arrived=10.17, car=Counting(4),
+               applied=(-0.5, 0.0), base=(-0.5, 0.0), truncated=True, episode_step=0)
+    log.record("start", r(0.08), False, sent=10.2, arrived=10.2)
+    assert (log.ticks, log.episode) == (8, 2)
+    # details that JSON cannot hold as they are: a dataclass, an array, anything else as text
+    log.event("detail", {"cfg": envs.RealCarConfig(port="/dev/x"), "a": np.array([1, 2]),
+                         "path": tmp_path.name, "obj": complex(1, 2)})
+    log.close()
+    log.record("learner", r(0.1), False, sent=11.0, arrived=11.0, **cmd)  # after close: ignored
+    log.event("late")
+    assert log.ticks == 8
+    run = ticklog.read_log(log.path)
+    assert run.complete and run.metadata == {"who": "test"}
+    assert [ticklog.PHASES[p] for p in run.phase] == ["start", "learner", "learner", "resume",
+                                                      "reset", "reset", "reset", "start"]
+    assert run.episode.tolist() == [0, 0, 0, 1, 1, 1, 1, 2]
+    assert run.episode_step.tolist() == [0, 1, 2, 0, 0, 0, 0, 0]
+    # compute: the command's send less the previous reading's arrival; step: arrival less send
+    np.testing.assert_allclose(run.compute_time, [np.nan, 0.005, 0.029, np.nan, 0.01, 0.005,
+                                                  0.05, np.nan], atol=1e-9)
+    np.testing.assert_allclose(run.step_time, [np.nan, 0.016, 0.011, np.nan, 0.01, 0.015, 0.01,
+                                               np.nan], atol=1e-9)
+    # over a period by the loop's gap until the car has a counter, then only by the counter
+    # (3 -> 4 at tick 5; still 4 at tick 6 although the gap was 50 ms)
+    assert run.overrun.tolist() == [False, False, True, False, False, True, False, False]
+    assert run.deadman.tolist() == [-1, 1, 0, -1, -1, -1, -1, -1]
+    assert run.takeover.tolist() == [False, False, True, False, False, False, False, False]
+    assert run.override.tolist() == [False, True, False, False, False, False, False, False]
+    assert run.nonfinite_action.tolist() == [False, False, True] + [False] * 5
+    assert run.collision.tolist() == [False, False, True, True, True, False, False, False]
+    assert run.terminated.tolist() == [False, False, True] + [False] * 5
+    assert run.truncated.tolist() == [False] * 6 + [True, False]
+    assert run.reward[1] == 0.7 and np.isnan(run.reward[[0, 2, 3]]).all()
+    assert run.car_stamp.tolist() == [0.0, 0.02, 0.04, 0.0, 0.02, 0.04, 0.06, 0.08]
+    assert (run.speed == 1.0).all() and (run.yaw_rate == np.float64(0.2)).all()
+    # tick stamps: the car's clock on the log's UTC anchor; its restart at tick 3 continues one
+    # period after the last stamp
+    ms = (run.log_time - run.log_time[0]) / 1e6
+    assert ms.tolist() == [0, 20, 40, 60, 80, 100, 120, 140]
+    assert np.isnan(run.applied[[0, 3, 7]]).all() and np.isnan(run.learner[4:]).all()
+    assert run.applied[4].tolist() == [-0.5, 0.0] and run.learner[1].tolist() == [0.5, f32(0.1)]
+    # a command is stamped its compute time after the previous reading, within the period
+    from mcap.reader import make_reader
+    with open(log.path, "rb") as f:
+        drive = [m.log_time for _, ch, m in make_reader(f).iter_messages(topics=["/drive"])]
+    t0 = run.log_time[0]
+    assert [d - t0 for d in drive] == [5_000_000, 20_000_000 + round(P * 1e9) - 1,
+                                       60_000_000 + 10_000_000, 80_000_000 + 5_000_000,
+                                       100_000_000 + round(P * 1e9) - 1]
+    kinds = [(e[2], e[3]) for e in run.events]
+    assert kinds[0][0] == "log_start" and kinds[0][1]["who"] == "test"
+    detail = kinds[3][1]
+    assert kinds[3][0] == "detail" and detail["a"] == [1, 2] and detail["obj"] == "(1+2j)"
+    assert detail["cfg"]["port"] == "/dev/x" and detail["cfg"]["speed_limit"] == 3.0
+    assert kinds[1:3] + kinds[4:] == [("episode_end", {"terminated": True, "steps": 2}),
+                                      ("episode_end", {"terminated": False, "steps": 0}),
+                                      ("close", {"ticks": 8, "dropped_ticks": 0})]
+    assert [e[0] for e in run.events] == [0, 3, 7, 8, 8]  # the tick count when written

@@ -68,7 +68,14 @@ TARGETS = {
     "mdp": ("envs/mdp.py", ["tests/test_mdp.py", "-k", "not env_checker"], None),
     # the run log (ticklog.py: the ROS 2 message encoders, the MCAP writer and reader) with its
     # fast tests; not the 5 s test that drives the real MPPI through a whole log
-    "ticklog": ("envs/ticklog.py", ["tests/test_ticklog.py", "-k", "not mppi_log_ticks"], None),
+    # (_msgdef and _cdr_struct run once at import, where mutmut cannot tell which test uses
+    # them: its "no tests"; the encoders they build are checked byte for byte against the
+    # library's own by test_the_fast_encoders_write_the_library_s_bytes)
+    "ticklog": ("envs/ticklog.py", ["tests/test_ticklog.py", "-k", "not mppi_log_ticks"],
+                [f"envs.ticklog.x_{f}__mutmut_*" for f in (
+                    "_stamp", "_head", "encode_drive", "encode_imu", "encode_tick", "encode_scan",
+                    "next_log_path", "_jsonable", "attach", "read_log", "recover")]
+                + ["envs.ticklog.xǁTickLogǁ*"]),
     # the frame of render_mode="rgb_array" (the render tests of tests/test_mdp.py)
     "render": ("envs/render.py", ["tests/test_mdp.py", "-k", "render"], None),
     # the package's front door (make, base_policy, indicator, the printed and logged strings)
