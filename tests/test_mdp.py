@@ -683,3 +683,47 @@ def test_episode_stats_count_slow_steps_and_speed_command_sign_changes_by_hand()
     *_, info = env.step(np.array([-1.0, 0.0]))
     assert info["episode_stats"] == pytest.approx(
         {"mean_speed": 0.2, "slow_share": 1.0, "speed_sign_changes": 0})
+
+
+def test_render_draw_frame_pixel_by_pixel():
+    from envs.render import SIZE, draw_frame
+    half = 2.0 * 1.05
+    scale = SIZE / (2 * half)
+
+    def px(x, y, cx=0.0, cy=0.0, h=half):  # (row, column) of a world point
+        return int(np.floor((h + cy - y) * scale)), int(np.floor((x - cx + h) * scale))
+
+    # the car at (0.5, -0.5) facing +y (long axis vertical); one return 1 m ahead of the LiDAR
+    scan = np.full(1081, np.nan)
+    scan[540] = 1.0
+    img = draw_frame((2.0, 1.0), (0.5, -0.5, math.pi / 2), scan, [(-1.0, 0.5), (-0.5, 1.0)],
+                     False)
+    assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8
+    colour = lambda x, y: tuple(img[px(x, y)])  # noqa: E731
+    assert colour(0.5, -0.5) == (240, 150, 30)                 # the body
+    assert colour(0.5, -0.5 + 0.27) == colour(0.5 + 0.14, -0.5) == (240, 150, 30)
+    assert colour(0.5, -0.5 + 0.32) == colour(0.5 + 0.18, -0.5) == (255, 255, 255)
+    assert colour(2.0, 0.0) == colour(0.0, -1.0) == (60, 60, 60)  # outer and inner wall
+    assert colour(1.5, 0.0) == (255, 255, 255)
+    r, c = px(0.5, -0.5 + 0.10 + 1.0)  # the return: LiDAR 0.10 ahead of the CG, 3 x 3 dots
+    assert (img[r - 1:r + 2, c - 1:c + 2] == (30, 170, 60)).all()
+    assert tuple(img[r - 2, c]) == tuple(img[r, c + 2]) == (255, 255, 255)
+    for x, y in ((-1.0, 0.5), (-0.5, 1.0)):  # the path, one pixel each
+        assert colour(x, y) == (80, 120, 230)
+        rr, cc = px(x, y)
+        assert tuple(img[rr + 1, cc]) == (255, 255, 255)
+    assert (np.all(img == (80, 120, 230), axis=-1)).sum() == 2
+    # in a contact the body is red; the real car's view (no arena) centres on the car, 3 m
+    red = draw_frame(None, (10.0, 20.0, 0.0), None, [], True)
+    h = 3.0 * 1.05
+    s = SIZE / (2 * h)
+    assert tuple(red[int(h * s), int(h * s)]) == (220, 40, 40)
+    assert not np.any(np.all(red == (60, 60, 60), axis=-1))  # no walls drawn
+    car = np.all(red == (220, 40, 40), axis=-1)
+    rows, cols = np.nonzero(car)
+    assert cols.max() - cols.min() + 1 == pytest.approx(0.58 * s, abs=1.5)  # facing +x
+    assert rows.max() - rows.min() + 1 == pytest.approx(0.31 * s, abs=1.5)
+    blank = draw_frame((2.0, 0.0), None, None, [], False)  # no pose: the car at the centre
+    assert tuple(blank[SIZE // 2, SIZE // 2]) == (240, 150, 30)
+    assert (np.all(blank == (60, 60, 60), axis=-1)).sum() > 500  # the outer wall only
+    assert tuple(blank[px(1.0, 0.0)]) == (255, 255, 255)  # inner radius 0: no inner wall
