@@ -727,3 +727,54 @@ def test_render_draw_frame_pixel_by_pixel():
     assert tuple(blank[SIZE // 2, SIZE // 2]) == (240, 150, 30)
     assert (np.all(blank == (60, 60, 60), axis=-1)).sum() > 500  # the outer wall only
     assert tuple(blank[px(1.0, 0.0)]) == (255, 255, 255)  # inner radius 0: no inner wall
+
+
+def test_render_draw_frame_edges_rotation_and_pixel_centres():
+    from envs.render import SIZE, draw_frame
+    half = 2.0 * 1.05
+    scale = SIZE / (2 * half)
+    centre = -half + (np.arange(SIZE) + 0.5) / scale  # world x of each column's centre
+
+    # a car turned by 0.5 rad: body along the heading, not across it
+    yaw = 0.5
+    img = draw_frame((2.0, 0.0), (0.3, 0.2, yaw), None, [], False)
+    body = np.all(img == (240, 150, 30), axis=-1)
+
+    def at(x, y):
+        return body[int(np.floor((half - y) * scale)), int(np.floor((x + half) * scale))]
+
+    c, s = math.cos(yaw), math.sin(yaw)
+    assert at(0.3 + 0.26 * c, 0.2 + 0.26 * s) and at(0.3 - 0.26 * c, 0.2 - 0.26 * s)
+    assert not at(0.3 - 0.26 * s, 0.2 + 0.26 * c) and not at(0.3 + 0.26 * s, 0.2 - 0.26 * c)
+    assert not at(0.0, 0.0)  # inner radius 0: no wall at the centre either
+    assert tuple(img[int(half * scale), int(half * scale)]) == (255, 255, 255)
+    # facing +x at the origin: the body's columns are those whose centre lies within 0.29 m
+    flat = np.all(draw_frame((2.0, 0.0), (0.0, 0.0, 0.0), None, [], False) == (240, 150, 30),
+                  axis=-1)
+    assert np.flatnonzero(flat.any(axis=0)).tolist() == np.flatnonzero(
+        np.abs(centre) <= 0.29).tolist()
+    rows_y = half - (np.arange(SIZE) + 0.5) / scale  # world y of each row's centre
+    assert np.flatnonzero(flat.any(axis=1)).tolist() == np.flatnonzero(
+        np.abs(rows_y) <= 0.155).tolist()
+    # no pose: the car at the origin facing +x, as above
+    assert (np.all(draw_frame((2.0, 0.0), None, None, [], False) == (240, 150, 30), axis=-1)
+            == flat).all()
+    # the wall is 2 pixels either side of its radius: 2.5 pixels out is blank
+    wall = np.all(img == (60, 60, 60), axis=-1)
+    r0 = int(np.floor((half - 0.0) * scale))  # the row through the centre
+    dist = np.abs(np.abs(centre) - 2.0) * scale  # pixels from the wall along that row
+    np.testing.assert_array_equal(wall[r0], dist < 2.0)
+    # path dots on the first and last row and column are drawn, those beyond are dropped
+    edge = 1e-6
+    path = [(-half + edge, half - edge), (half - edge, -half + edge), (half + 0.1, 0.0)]
+    e = np.all(draw_frame((2.0, 0.0), (0.0, 0.0, 0.0), None, path, False) == (80, 120, 230),
+               axis=-1)
+    assert e[0, 0] and e[SIZE - 1, SIZE - 1] and e.sum() == 2
+    # a return seen by a car facing +x: the LiDAR sits 0.10 m ahead of the CG
+    scan = np.full(1081, np.nan)
+    scan[540] = 1.0
+    dots = np.all(draw_frame((2.0, 0.0), (-0.5, 0.0, 0.0), scan, [], False) == (30, 170, 60),
+                  axis=-1)
+    rows, cols = np.nonzero(dots)
+    j = int(np.floor((-0.5 + 0.10 + 1.0 + half) * scale))
+    assert sorted(set(cols.tolist())) == [j - 1, j, j + 1] and len(rows) == 9
