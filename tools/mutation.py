@@ -86,7 +86,8 @@ TARGETS = {
                               "accepted or refused or negative or command_box or given_flags "
                               "or resume_takes"], None),
     # the joystick event codec and reader thread (its tests on a pseudo-terminal)
-    "gamepad": ("hardware/gamepad.py", ["tests/test_car.py", "-k", "joystick or gamepad"], None),
+    "gamepad": ("hardware/gamepad.py", ["tests/test_gamepad.py", "tests/test_car.py", "-k",
+                                        "joystick or gamepad"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
