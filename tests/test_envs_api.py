@@ -63,10 +63,48 @@ def test_make_builds_the_simulated_env_from_the_config():
         envs.make(EnvConfig(wall_radius=0.1), base=base)
 
 
-def test_video_every_n_episodes():
-    env = envs.record_video(envs.make(base=Fixed(), render_mode="rgb_array"), "/tmp/unused", 25)
-    assert [env.episode_trigger(e) for e in (0, 1, 24, 25, 50)] == [True, False, False, True,
-                                                                     True]
+def test_video_every_n_episodes(tmp_path):
+    env = envs.record_video(envs.make(base=Fixed(), render_mode="rgb_array"), str(tmp_path), 10)
+    assert [env.episode_trigger(e) for e in (0, 1, 9, 10, 20)] == [True, False, False, True, True]
+    env = envs.record_video(envs.make(base=Fixed(), render_mode="rgb_array"), str(tmp_path))
+    assert [env.episode_trigger(e) for e in (0, 24, 25, 26, 50)] == [True, False, True, False,
+                                                                     True]  # every 25 by default
+    assert env.disable_logger is True  # no moviepy progress bar in the run's output
+
+
+def test_the_indicator_reaches_the_env():
+    env = envs.make(EnvConfig(collision_margin=0.10), base=Fixed())
+    scan = np.full(1081, 10.0)
+    scan[900] = 0.23  # inside the 10 cm margin (see above)
+    assert env.indicator(scan) and not env.indicator(np.full(1081, 10.0))
+
+
+def test_log_ticks_writes_the_next_free_file_with_the_metadata(tmp_path):
+    from envs import ticklog
+    env = envs.make(base=Fixed())
+    log = envs.log_ticks(env, str(tmp_path), who="test")
+    assert log.path == str(tmp_path / "ticks-000.mcap") and env.tick_log is log
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    env.close()
+    other = envs.make(base=Fixed())
+    assert envs.log_ticks(other, str(tmp_path), "run").path == str(tmp_path / "run-000.mcap")
+    assert envs.log_ticks(envs.make(base=Fixed()), str(tmp_path)).path == \
+        str(tmp_path / "ticks-001.mcap")
+    run = ticklog.read_log(log.path)
+    assert len(run) == 2 and run.metadata["who"] == "test"
+    assert run.metadata["car"] == "SimCar"
+
+
+def test_make_real_hands_the_car_settings_and_the_env_config_to_the_driver(tmp_path):
+    # no device at that port: the driver's error names it (the settings given reached it; the
+    # default port is not tried here, a car may be plugged in)
+    with pytest.raises(envs.RealCarUnavailable, match="ttyNONE"):
+        envs.make(real=True, real_car=envs.RealCarConfig(port=str(tmp_path / "ttyNONE")))
+    # the env's command box is checked against the car's clamps (the config reached it)
+    with pytest.raises(ValueError, match="--real-car.speed-limit"):
+        envs.make(EnvConfig(speed_max=3.0), real=True,
+                  real_car=envs.RealCarConfig(port=str(tmp_path / "ttyNONE"), speed_limit=2.0))
 
 
 def test_the_output_line():
