@@ -195,8 +195,8 @@ def resume_settings(saved, cli, keep, argv: list[str] | None = None):
                if f"real-car.{_flag(f.name)}" in given}
     out = dataclasses.replace(saved, **{k: getattr(cli, k) for k in keep},
                               real_car=dataclasses.replace(saved.real_car, **devices))
-    for name, value in _flat(cli):
-        if _flag(name) not in given or name in keep or name.startswith("real_car."):
+    for name, value in _flat(cli):  # (a --real-car.* flag given is today's: never a note)
+        if _flag(name) not in given or name in keep:
             continue
         kept = _flat_get(out, name)
         if kept != value:

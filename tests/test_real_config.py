@@ -79,17 +79,42 @@ def test_a_command_box_beyond_the_car_s_clamps_is_refused_before_connecting(env_
     cfg = RealCarConfig(port="/nonexistent/tty", connect_timeout=0.05, **car_kw)
     with pytest.raises(ValueError, match=f"--real-car.{flag} "):
         make_real_car(cfg, envs.EnvConfig(**env_kw))
-    # at the clamp exactly the box is fine: the next thing is the (missing) device
+    # at the clamp exactly (and within 1e-9 of it) the box is fine: the next thing is the
+    # (missing) device
     at = dict(car_kw)
     key = next(iter(at))
     at[key] = abs(next(iter(env_kw.values())))
     with pytest.raises(envs.RealCarUnavailable):
         make_real_car(RealCarConfig(port="/nonexistent/tty", connect_timeout=0.05, **at),
                       envs.EnvConfig(**env_kw))
+    if key == "speed_limit":  # the tolerance: 1e-9 beyond the clamp still passes
+        with pytest.raises(envs.RealCarUnavailable):
+            make_real_car(RealCarConfig(port="/nonexistent/tty", speed_limit=3.0 - 1e-9),
+                          envs.EnvConfig(speed_max=3.0))
 
 
 def test_given_flags_as_tyro_spells_them():
     argv = ["--resume", "ck.pt", "--env.max_episode_steps=300", "--real-car.no-deadman",
-            "--no-save-model", "-x", "--", "value", "--seed", "4"]
+            "--no-save-model", "-x", "--", "value", "--seed", "4", "--exp-name=a=b", "--y"]
     assert _given_flags(argv) == {"resume", "env.max-episode-steps", "real-car.no-deadman",
-                                  "real-car.deadman", "no-save-model", "save-model", "seed"}
+                                  "real-car.deadman", "no-save-model", "save-model", "seed",
+                                  "exp-name", "y"}
+
+
+def test_a_resume_notes_only_the_flags_given(capsys, monkeypatch):
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Args:  # the shape of the scripts' Args
+        seed: int = 1
+        env: envs.EnvConfig = field(default_factory=envs.EnvConfig)
+        real_car: RealCarConfig = field(default_factory=RealCarConfig)
+
+    # the checkpoint differs from today's defaults in a flag not given (--env.w-v): no note
+    saved = Args(seed=3, env=envs.EnvConfig(w_v=2.0), real_car=RealCarConfig(port="/dev/a"))
+    cli = Args(seed=4, real_car=RealCarConfig(port="/dev/b"))
+    monkeypatch.setattr("sys.argv", ["sac.py", "--seed", "4", "--real-car.port", "/dev/b"])
+    out = envs.real.resume_settings(saved, cli, ())  # the flags from sys.argv
+    assert (out.seed, out.env.w_v, out.real_car.port) == (3, 2.0, "/dev/b")
+    assert capsys.readouterr().out.splitlines() == [
+        "note: --seed 4 is ignored on --resume: the run keeps 3 from its checkpoint"]
