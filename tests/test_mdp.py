@@ -714,10 +714,14 @@ def test_render_draw_frame_pixel_by_pixel():
         assert tuple(img[rr + 1, cc]) == (255, 255, 255)
     assert (np.all(img == (80, 120, 230), axis=-1)).sum() == 2
     # in a contact the body is red; the real car's view (no arena) centres on the car, 3 m
-    red = draw_frame(None, (10.0, 20.0, 0.0), None, [], True)
+    ahead = np.full(1081, np.nan)
+    ahead[540] = 1.0  # a return 1 m ahead of the LiDAR, 1.1 m ahead of the car, at (11.1, 20)
+    red = draw_frame(None, (10.0, 20.0, 0.0), ahead, [(9.0, 21.0)], True)
     h = 3.0 * 1.05
     s = SIZE / (2 * h)
     assert tuple(red[int(h * s), int(h * s)]) == (220, 40, 40)
+    assert tuple(red[int(h * s), int((1.1 + h) * s)]) == (30, 170, 60)  # the car's own frame
+    assert tuple(red[int((h - 1.0) * s), int((h - 1.0) * s)]) == (80, 120, 230)  # the path
     assert not np.any(np.all(red == (60, 60, 60), axis=-1))  # no walls drawn
     car = np.all(red == (220, 40, 40), axis=-1)
     rows, cols = np.nonzero(car)
@@ -766,7 +770,8 @@ def test_render_draw_frame_edges_rotation_and_pixel_centres():
     np.testing.assert_array_equal(wall[r0], dist < 2.0)
     # path dots on the first and last row and column are drawn, those beyond are dropped
     edge = 1e-6
-    path = [(-half + edge, half - edge), (half - edge, -half + edge), (half + 0.1, 0.0)]
+    path = [(-half + edge, half - edge), (half - edge, -half + edge), (half + 0.1, 0.0),
+            (0.0, -half - edge)]  # the last two: one column and one row beyond the frame
     e = np.all(draw_frame((2.0, 0.0), (0.0, 0.0, 0.0), None, path, False) == (80, 120, 230),
                axis=-1)
     assert e[0, 0] and e[SIZE - 1, SIZE - 1] and e.sum() == 2
