@@ -83,7 +83,7 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
         if seconds is None:  # from the event times (first to last scalar)
             seconds = ret[-1].wall_time - min(v[0].wall_time for v in s.values())
         coll = s.get("charts/collisions", [])
-        resets = [e.value for e in s.get("charts/reset_steps", [])]
+        resets = [(e.step, e.value) for e in s.get("charts/reset_steps", [])]
         steps = np.array([e.step for e in ret])
         per_ep = {name: np.array([e.value for e in s.get(tag, [])]) for name, tag in (
             ("mean_speed", "charts/mean_speed"), ("slow_share", "charts/slow_share"),
@@ -91,10 +91,9 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
             ("lengths", "charts/episodic_length"))}
         runs.append(Run(method, int(seed), tb[-1], np.array([e.value for e in ret]),
                         steps, int(coll[-1].value) if coll else 0,
-                        float(seconds), sum(r >= STUCK for r in resets), [d for d in sorted(glob.glob(
+                        float(seconds), sum(v >= STUCK for _, v in resets), [d for d in sorted(glob.glob(
                             os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)],
-                        driven_before=driven_before(steps, per_ep["lengths"], [
-                            (e.step, e.value) for e in s.get("charts/reset_steps", [])]),
+                        driven_before=driven_before(steps, per_ep["lengths"], resets),
                         **per_ep))
     return runs
 
