@@ -475,8 +475,8 @@ def plot_paths_by_time(groups: dict[str, list[Run]], title: str, path: str, radi
             files = [f for f in (os.path.join(r.folder, "paths", f"episode_{i + 1:04d}.npy")
                                  for i in eps) if os.path.isfile(f)]
             if not files:
-                ax.set_title(f"{m}, seed {r.seed}: {mark} min not reached\n(the run drove "
-                             f"{t_min[-1]:.0f} min)", fontsize=9)
+                ax.set_title(f"{m}, seed {r.seed}: {mark} min not reached\n(its last "
+                             f"episode starts after {t_min[-1]:.1f} min)", fontsize=9)
                 continue
             draw_paths(ax, files)
             ax.set_title(f"{m}, seed {r.seed}: after {mark} min\nepisodes {eps[0] + 1}-"
