@@ -415,3 +415,171 @@ def test_record_writes_every_field_by_hand(tmp_path):
                                       ("episode_end", {"terminated": False, "steps": 0}),
                                       ("close", {"ticks": 8, "dropped_ticks": 0})]
     assert [e[0] for e in run.events] == [0, 3, 7, 8, 8]  # the tick count when written
+
+
+def reading_at(stamp, speed=1.0):
+    return envs.Reading(speed=speed, steering=0.1, yaw_rate=0.2, accel_x=0.3, accel_y=0.4,
+                        scan=np.full(1081, 2.0), stamp=stamp)
+
+
+def raw_messages(path, topics):
+    """(topic, log_time, publish_time, sequence, decoded message) straight from the file."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(ch.topic, m.log_time, m.publish_time, m.sequence, dec)
+                for _, ch, m, dec in r.iter_decoded_messages(topics=topics)]
+
+
+def test_stamps_across_clock_restarts_equal_stamps_and_a_long_run(tmp_path):
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"))
+    # the car's clock: 0, 20 ms, 40 ms; restart at 0 (then 20, 50, 50 again, 60 ms); a second
+    # restart at 0 (then 30 ms); and a reading after 100 s
+    stamps = [0.0, 0.02, 0.04, 0.0, 0.02, 0.05, 0.05, 0.06, 0.0, 0.03, 100.03]
+    phases = ["start", "learner", "learner", "resume", "reset", "reset", "reset", "reset",
+              "start", "learner", "learner"]
+    for k, (p, st) in enumerate(zip(phases, stamps)):
+        log.record(p, reading_at(st), False, sent=1.0 + k, arrived=1.0 + k)
+    log.close()
+    assert log.error is None
+    run = ticklog.read_log(log.path)
+    ns = (run.log_time - run.log_time[0]).tolist()
+    ms = 1_000_000
+    assert ns == [0, 20 * ms, 40 * ms, 60 * ms, 80 * ms, 110 * ms, 110 * ms, 120 * ms,
+                  140 * ms, 170 * ms, 100_030 * ms + 140 * ms]
+    assert run.episode.tolist() == [0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2]
+
+
+def test_the_first_tick_with_a_command_and_the_overrun_edge(tmp_path):
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"))
+    cmd = dict(applied=(1.0, 0.0), base=(1.0, 0.0))
+    # the first record already carries a command (no reading before it to time against), on
+    # a car that counts its overruns
+    log.record("learner", reading_at(0.0), False, sent=0.0, arrived=0.0, car=Counting(0), **cmd)
+    log.record("learner", reading_at(0.02), False, sent=0.02, arrived=0.02, **cmd)  # 20 ms
+    log.record("learner", reading_at(0.04), False, sent=0.0400001, arrived=0.05, **cmd)
+    log.record("start", reading_at(0.06), False, sent=0.06, arrived=0.06)
+    log.record("start", reading_at(0.08), False, sent=0.08, arrived=0.08)  # a new episode
+    log.close()
+    run = ticklog.read_log(log.path)
+    assert np.isnan(run.compute_time[0]) and run.compute_time[1] == 0.02
+    # exactly one period is not an overrun; a tenth of a microsecond more is
+    assert run.overrun.tolist() == [False, False, True, False, False]
+    assert run.episode.tolist() == [0, 0, 0, 1, 2]
+    drive = [m[1] for m in raw_messages(log.path, ["/drive"])]
+    assert drive[0] == run.log_time[0]  # no compute time: stamped with the reading before
+
+
+def test_events_carry_their_stamp_episode_and_sequence(tmp_path):
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"), {"who": "x"})
+    log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
+    log.record("learner", reading_at(0.02), True, sent=0.01, arrived=0.02, applied=(1, 0),
+               terminated=True, episode_step=1)
+    log.record("resume", reading_at(0.04), False, sent=0.04, arrived=0.04)
+    log.event("note", {"k": 1})
+    log.close()
+    assert log.error is None
+    events = raw_messages(log.path, ["/events"])
+    ticks = {m[3]: m[1] for m in raw_messages(log.path, ["/tick"])}  # sequence -> stamp
+    assert [e[4].kind for e in events] == ["log_start", "episode_end", "note", "close"]
+    assert [e[4].episode for e in events] == [0, 0, 1, 1]
+    assert [e[4].tick for e in events] == [e[3] for e in events] == [0, 2, 3, 3]
+    assert events[0][4].detail == '{"file": "t.mcap", "who": "x"}'
+    for _, log_time, publish, _, msg in events:
+        stamp = msg.header.stamp
+        assert log_time == publish == stamp.sec * 10**9 + stamp.nanosec
+        assert msg.header.frame_id == ""
+    assert events[1][1] == ticks[1] and events[2][1] == ticks[2]  # the last tick's stamp
+    assert sorted(ticks) == [0, 1, 2]
+    # one channel per topic
+    from mcap.reader import make_reader
+    with open(log.path, "rb") as f:
+        topics = sorted(c.topic for c in make_reader(f).get_summary().channels.values())
+    assert topics == ["/drive", "/events", "/imu", "/scan", "/tick"]
+
+
+def test_an_episode_end_is_on_the_disk_before_the_log_closes(tmp_path):
+    import time
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"))
+    log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
+    for k in range(1, 4):
+        log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
+                   applied=(1, 0), terminated=k == 3, episode_step=k)
+    deadline = time.monotonic() + 10
+    while True:  # the writer closes the chunk at the episode's end
+        try:
+            run = ticklog.read_log(log.path)
+            if len(run) == 4:
+                break
+        except ticklog.LogError:
+            pass
+        assert time.monotonic() < deadline, "the episode never reached the disk"
+        time.sleep(0.02)
+    assert not run.complete  # still open: read up to the last chunk
+    # 80 ticks of about 4.4 kB close a 256 kB chunk without any event (mcap's default chunk,
+    # 1 MB, would hold them all until the log closes)
+    for k in range(4, 84):
+        log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
+                   applied=(1, 0), episode_step=k)
+    deadline = time.monotonic() + 10
+    while len(ticklog.read_log(log.path)) == 4:
+        assert time.monotonic() < deadline, "no chunk written after 350 kB of ticks"
+        time.sleep(0.02)
+    log.close()
+
+
+def test_a_slow_disk_drops_ticks_counts_them_and_says_so(tmp_path, capsys, monkeypatch):
+    import threading
+    import time
+    entered, release = threading.Event(), threading.Event()
+    write = ticklog.TickLog._write_tick
+
+    def slow(self, *a):
+        entered.set()
+        release.wait(10)
+        return write(self, *a)
+
+    monkeypatch.setattr(ticklog.TickLog, "_write_tick", slow)
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"), queue_ticks=2)
+    while not log._queue.empty():  # the writer has taken log_start
+        time.sleep(0.005)
+    log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
+    assert entered.wait(10)  # the writer holds this tick; two more fit the queue
+    for k in range(1, 5):
+        log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
+                   applied=(1, 0))
+    assert (log.ticks, log.dropped) == (5, 2)
+    release.set()
+    while not log._queue.empty():  # the writer catches up (so the close event fits)
+        time.sleep(0.005)
+    log.close()
+    assert len(ticklog.read_log(log.path)) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"warning: the tick log {log.path} dropped 2 ticks (the disk was too slow)"]
+
+
+def test_attach_records_the_run_in_the_file(tmp_path):
+    import datetime
+    import json
+    from dataclasses import asdict
+    cfg = EnvConfig(wall_radius=3.5)
+    env = envs.make(cfg, residual=True, base=BackOut())
+    log = ticklog.attach(env, str(tmp_path), "run", script="x")
+    assert env.unwrapped.tick_log is log and log.path == str(tmp_path / "run-000.mcap")
+    env.close()
+    from mcap.reader import make_reader  # (no ticks were recorded: read_log would refuse)
+    with open(log.path, "rb") as f:
+        (m,) = [x.metadata for x in make_reader(f).iter_metadata() if x.name == "run"]
+    started = datetime.datetime.fromisoformat(m["started_utc"])
+    assert started.utcoffset() == datetime.timedelta(0)
+    assert abs((datetime.datetime.now(datetime.timezone.utc) - started).total_seconds()) < 60
+    assert (m["car"], m["residual"], m["script"]) == ("SimCar", "True", "x")
+    assert json.loads(m["env_config"]) == json.loads(json.dumps(asdict(cfg)))
+
+
+def test_the_next_log_path_skips_every_existing_file(tmp_path):
+    for n in (0, 1):
+        (tmp_path / f"ticks-00{n}.mcap").write_bytes(b"")
+    assert ticklog.next_log_path(str(tmp_path)) == str(tmp_path / "ticks-002.mcap")
+    assert ticklog.next_log_path(str(tmp_path), "other") == str(tmp_path / "other-000.mcap")
