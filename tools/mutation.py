@@ -84,7 +84,7 @@ TARGETS = {
     # make_real_car's connect is hardware/car.py, which runs against emulated devices)
     "real": ("envs/real.py", ["tests/test_real_config.py", "tests/test_car.py", "-k",
                               "accepted or refused or negative or command_box or given_flags "
-                              "or resume_takes"], None),
+                              "or resume_takes or resume_notes"], None),
     # the joystick event codec and reader thread (its tests on a pseudo-terminal)
     "gamepad": ("hardware/gamepad.py", ["tests/test_gamepad.py", "tests/test_car.py", "-k",
                                         "joystick or gamepad"], None),
