@@ -517,6 +517,14 @@ def test_an_episode_end_is_on_the_disk_before_the_log_closes(tmp_path):
         assert time.monotonic() < deadline, "the episode never reached the disk"
         time.sleep(0.02)
     assert not run.complete  # still open: read up to the last chunk
+    fixed = str(tmp_path / "fixed.mcap")  # what recover writes: a ros2-profile file of ours
+    assert ticklog.recover(log.path, fixed)[0] > 0
+    from mcap.reader import make_reader
+    with open(fixed, "rb") as f:
+        head = make_reader(f).get_header()
+    assert (head.profile, head.library) == ("ros2", "rfr ticklog recover")
+    with pytest.raises(ticklog.LogError, match="recover writes a new file, not over"):
+        ticklog.recover(fixed, fixed)
     # 80 ticks of about 4.4 kB close a 256 kB chunk without any event (mcap's default chunk,
     # 1 MB, would hold them all until the log closes)
     for k in range(4, 84):
@@ -576,6 +584,18 @@ def test_attach_records_the_run_in_the_file(tmp_path):
     assert abs((datetime.datetime.now(datetime.timezone.utc) - started).total_seconds()) < 60
     assert (m["car"], m["residual"], m["script"]) == ("SimCar", "True", "x")
     assert json.loads(m["env_config"]) == json.loads(json.dumps(asdict(cfg)))
+
+
+def test_a_log_attached_mid_run_counts_episodes_from_its_first_resume(tmp_path):
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"))
+    log.record("resume", reading_at(0.0), False, sent=0.0, arrived=0.0)  # a new episode
+    log.record("start", reading_at(0.02), False, sent=0.02, arrived=0.02)  # and another
+    log.record("learner", reading_at(0.04), False, sent=0.03, arrived=0.04, applied=(1, 0))
+    log.close()
+    assert ticklog.read_log(log.path).episode.tolist() == [1, 2, 2]
+    env = envs.make(EnvConfig(), base=BackOut())
+    assert ticklog.attach(env, str(tmp_path)).path == str(tmp_path / "ticks-000.mcap")
+    env.close()
 
 
 def test_the_next_log_path_skips_every_existing_file(tmp_path):
