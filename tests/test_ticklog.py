@@ -603,3 +603,53 @@ def test_the_next_log_path_skips_every_existing_file(tmp_path):
         (tmp_path / f"ticks-00{n}.mcap").write_bytes(b"")
     assert ticklog.next_log_path(str(tmp_path)) == str(tmp_path / "ticks-002.mcap")
     assert ticklog.next_log_path(str(tmp_path), "other") == str(tmp_path / "other-000.mcap")
+
+
+def test_read_log_says_where_and_why_it_stops(tmp_path):
+    import time
+    why = "it ends mid-record (the run was killed?)"
+    empty_open = ticklog.TickLog(str(tmp_path / "none.mcap"))  # log_start only, still open
+    log = ticklog.TickLog(str(tmp_path / "open.mcap"))
+    log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
+    log.record("learner", reading_at(0.02), False, sent=0.01, arrived=0.02, applied=(1, 0),
+               terminated=True, episode_step=1)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            run = ticklog.read_log(log.path)
+            break
+        except ticklog.LogError:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    size = os.path.getsize(log.path)
+    assert len(run) == 2 and not run.complete
+    assert run.problem == f"{log.path} stops at byte {size}: {why}"
+    data = open(log.path, "rb").read()
+    cut = tmp_path / "cut.mcap"  # cut inside a record: the reader's own error, by type
+    cut.write_bytes(data[:-7])
+    run = ticklog.read_log(str(cut))
+    assert len(run) == 2 and run.problem.startswith(f"{cut} stops at byte ")
+    assert run.problem.endswith(": error: unpack requires a buffer of 8 bytes")
+    magic = tmp_path / "magic.mcap"  # nothing but the magic: nothing to read
+    magic.write_bytes(data[:8])
+    with pytest.raises(ticklog.LogError) as e:
+        ticklog.read_log(str(magic))
+    assert str(e.value) == f"{magic}: cannot be read, {why}"
+    with pytest.raises(ticklog.LogError) as e:  # only the log_start event: no tick
+        ticklog.read_log(empty_open.path)
+    assert str(e.value) == (f"{empty_open.path}: holds no whole tick ({empty_open.path} stops "
+                            f"at byte {os.path.getsize(empty_open.path)}: {why})")
+    empty_open.close()
+    with pytest.raises(ticklog.LogError) as e:  # closed, complete, and still no tick
+        ticklog.read_log(empty_open.path)
+    assert str(e.value) == f"{empty_open.path}: holds no whole tick"
+    log.close()
+    from mcap.reader import make_reader
+    with open(log.path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    bad = bytearray(open(log.path, "rb").read())
+    bad[chunk.chunk_start_offset + 60] ^= 0x01  # inside the first chunk's compressed records
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(bytes(bad))
+    with pytest.raises(ticklog.LogError, match=r"broken.mcap: cannot be read, ZstdError: "):
+        ticklog.read_log(str(broken))
