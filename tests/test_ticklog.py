@@ -506,7 +506,7 @@ def test_an_episode_end_is_on_the_disk_before_the_log_closes(tmp_path):
     for k in range(1, 4):
         log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
                    applied=(1, 0), terminated=k == 3, episode_step=k)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 3
     while True:  # the writer closes the chunk at the episode's end
         try:
             run = ticklog.read_log(log.path)
@@ -530,7 +530,7 @@ def test_an_episode_end_is_on_the_disk_before_the_log_closes(tmp_path):
     for k in range(4, 84):
         log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
                    applied=(1, 0), episode_step=k)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 3
     while len(ticklog.read_log(log.path)) == 4:
         assert time.monotonic() < deadline, "no chunk written after 350 kB of ticks"
         time.sleep(0.02)
@@ -545,21 +545,25 @@ def test_a_slow_disk_drops_ticks_counts_them_and_says_so(tmp_path, capsys, monke
 
     def slow(self, *a):
         entered.set()
-        release.wait(10)
+        release.wait(3)
         return write(self, *a)
 
     monkeypatch.setattr(ticklog.TickLog, "_write_tick", slow)
     log = ticklog.TickLog(str(tmp_path / "t.mcap"), queue_ticks=2)
+    deadline = time.monotonic() + 3
     while not log._queue.empty():  # the writer has taken log_start
+        assert time.monotonic() < deadline
         time.sleep(0.005)
     log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
-    assert entered.wait(10)  # the writer holds this tick; two more fit the queue
+    assert entered.wait(3)  # the writer holds this tick; two more fit the queue
     for k in range(1, 5):
         log.record("learner", reading_at(0.02 * k), False, sent=0.02 * k, arrived=0.02 * k,
                    applied=(1, 0))
     assert (log.ticks, log.dropped) == (5, 2)
     release.set()
+    deadline = time.monotonic() + 3
     while not log._queue.empty():  # the writer catches up (so the close event fits)
+        assert time.monotonic() < deadline
         time.sleep(0.005)
     log.close()
     assert len(ticklog.read_log(log.path)) == 3
@@ -613,7 +617,7 @@ def test_read_log_says_where_and_why_it_stops(tmp_path):
     log.record("start", reading_at(0.0), False, sent=0.0, arrived=0.0)
     log.record("learner", reading_at(0.02), False, sent=0.01, arrived=0.02, applied=(1, 0),
                terminated=True, episode_step=1)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 3
     while True:
         try:
             run = ticklog.read_log(log.path)
