@@ -657,3 +657,18 @@ def test_read_log_says_where_and_why_it_stops(tmp_path):
     broken.write_bytes(bytes(bad))
     with pytest.raises(ticklog.LogError, match=r"broken.mcap: cannot be read, ZstdError: "):
         ticklog.read_log(str(broken))
+
+
+def test_scans_read_back_as_float32_with_no_return_as_nan(tmp_path):
+    scan = np.linspace(0.1, 30.0, 1081)
+    scan[[0, 500, 1080]] = np.nan  # no return (the LaserScan holds +inf there)
+    log = ticklog.TickLog(str(tmp_path / "t.mcap"))
+    log.record("start", envs.Reading(speed=0.0, steering=0.0, yaw_rate=0.0, accel_x=0.0,
+                                     accel_y=0.0, scan=scan, stamp=0.0), False, 0.0, 0.0)
+    log.close()
+    assert ticklog.read_log(log.path).scan is None  # only when asked for
+    run = ticklog.read_log(log.path, scans=True)
+    assert run.scan.dtype == np.float32 and run.scan.shape == (1, 1081)
+    np.testing.assert_array_equal(run.scan[0], scan.astype(np.float32))
+    assert np.isnan(run.scan[0, [0, 500, 1080]]).all() and np.isfinite(run.scan[0, 1:500]).all()
+    assert run.path == log.path and run.tick.dtype == np.int64
