@@ -178,28 +178,33 @@ def trace_reset(setting: str, radius: float, tyre: str, seed: int, episode: int,
     env, planner, rng = cell_env(setting, radius, tyre, seed, mppi_overrides, env_overrides)
     u = env.unwrapped
     ticks: list[dict] = []
-    plain_record = u._record
 
-    def record(phase, **tick):  # the env's own logging hook, read as it drives the reset
-        if phase in ("resume", "reset") and (phase == "resume" or len(ticks) % every == 0):
-            x, y, yaw = u.car.info().get("pose", (np.nan,) * 3)
-            with np.errstate(invalid="ignore"):
-                near = float(np.nanmin(u.reading.scan))
-            ticks.append({"tick": len(ticks), "x": round(x, 4), "y": round(y, 4),
-                          "yaw_deg": round(float(np.degrees(yaw)) % 360, 2),
-                          "speed": round(u.reading.speed, 3),
-                          "steering": round(u.reading.steering, 3), "collision": u.collision,
-                          "restartable": u.restartable(),
-                          "command": [round(float(c), 3) for c in u.base_action],
-                          "nearest": round(near, 3)})
-        elif phase == "reset":
-            ticks.append(None)  # counted, not kept
-        return plain_record(phase, **tick)
+    class Tracer:  # on the env's one logging hook (ResetFreeEnv.tick_log), as a TickLog sits
+        def record(self, phase, reading, collision, *args, **kwargs):
+            if phase == "reset" and len(ticks) % every:
+                ticks.append(None)  # counted, not kept
+            elif phase in ("resume", "reset"):
+                x, y, yaw = u.car.info().get("pose", (np.nan,) * 3)
+                with np.errstate(invalid="ignore"):
+                    near = float(np.nanmin(reading.scan))
+                ticks.append({"tick": len(ticks), "x": round(x, 4), "y": round(y, 4),
+                              "yaw_deg": round(float(np.degrees(yaw)) % 360, 2),
+                              "speed": round(reading.speed, 3),
+                              "steering": round(reading.steering, 3), "collision": collision,
+                              "restartable": u.restartable(),
+                              "command": [round(float(c), 3) for c in u.base_action],
+                              "nearest": round(near, 3)})
+
+        def event(self, *args, **kwargs):
+            pass
+
+        def close(self):
+            pass
 
     for k in range(1, episode + 1):
         mppi.drive_episode(env, planner if driver == "mppi" else random_commands(env, rng))
         if k == episode:
-            u._record = record
+            u.tick_log = Tracer()
         env.reset()
     env.close()
     return [t for t in ticks if t is not None]
