@@ -18,7 +18,8 @@ README's MPPI section and docs/calibration.md give the figures):
   cost terms   w_clear (near walls), w_stuck (per step in collision), w_terminal at lookahead
   reset mode   reset_dt (longer steps), reset_dt_far (longer still when no plan gets out or
                none ends facing open space), reset_face, reset_hold,
-               reset_until_restartable, reset_lateral_accel (friction limit)
+               reset_until_restartable, reset_lateral_accel (friction limit),
+               stall_solves / stall_steer (a reset wedged against the wall steers less)
 """
 
 import math
@@ -105,6 +106,15 @@ class MPPIConfig:
     (``MPPI.recovering``, set by envs.mdp), not only in and just after a contact: a car
     stopped nose to the wall, clear of it but closer than the restart distance, otherwise
     creeps to and fro in normal mode until the reset's cap"""
+    stall_solves: int = 400
+    """a reset wedged against the wall: once the car has been at rest (|v| < 0.05 m/s) for this
+    many solves of one env reset, the steering samples are limited to +-stall_steer for the
+    rest of that reset (0 = never). In contact every plan costs about the same and full lock
+    wins, which at 4.0 m swings the rear overhang into the wall for good (5 capped resets of
+    1800, docs/calibration.md). A reset shorter than this drives exactly as without the rule"""
+    stall_steer: float = 0.21
+    """rad, the steering bound of a stalled reset (half lock: 0.10-0.30 rad drives the wedged
+    car out, tests/test_sim.py)"""
     collision_margin: float = 0.05
     """m around the footprint that counts as a collision"""
     # the car as the planner models it (F1TENTH geometry and actuator limits)
@@ -129,8 +139,10 @@ class MPPIConfig:
         for name in ("num_samples", "horizon"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MPPIConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.stall_solves) < 0:
+            raise ValueError(f"MPPIConfig.stall_solves must be >= 0, got {self.stall_solves}")
         for name in ("temperature", "dt", "reset_dt", "resolution", "extent",
-                     "steer_max", "speed_max"):
+                     "steer_max", "speed_max", "stall_steer"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPPIConfig.{name} must be > 0, got {v}")
@@ -372,6 +384,7 @@ class MPPI:
         self.mean = np.zeros((self.cfg.horizon, 2))
         self.since_collision = self.cfg.reset_hold  # solves since the last collision
         self.recovering = False  # set by the env while its reset-free reset drives
+        self.stalled = 0  # solves of that reset with the car at rest
 
     def __call__(self, reading) -> np.ndarray:
         """Base-policy interface of envs.mdp: a Reading in, an action out."""
@@ -535,6 +548,9 @@ class MPPI:
         self.since_collision = 0 if inside.size else self.since_collision + 1
         reset_mode = (self.since_collision < c.reset_hold
                       or (self.recovering and c.reset_until_restartable))
+        # solves of this reset at rest, in a row or not (a wedged car jiggles and its contact
+        # flickers at the margin): past stall_solves the reset steers less until it ends
+        self.stalled = (self.stalled + (abs(speed) < 0.05)) if self.recovering else 0
         # Gaussian perturbations by Box-Muller (exact, and 2.5x faster than numpy's normal),
         # laid out (T, 2, K) as the rollout wants them
         K, T, f32 = c.num_samples, c.horizon, np.float32
@@ -554,6 +570,8 @@ class MPPI:
         actions += self.mean.astype(f32)[:, :, None]
         np.maximum(actions, self.low32, out=actions)
         np.minimum(actions, self.high32, out=actions)
+        if c.stall_solves and self.stalled >= c.stall_solves:  # wedged: steer less (stall_steer)
+            np.clip(actions[:, 1], -c.stall_steer, c.stall_steer, out=actions[:, 1])
         reward = self.rollout_reward(actions, speed, steering,
                                      c.reset_dt if reset_mode else c.dt, reset_mode)
         # no plan gets out, or none ends facing open space: look further

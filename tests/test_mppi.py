@@ -211,9 +211,85 @@ def test_bad_scans_plan_without_failing():
 def test_inconsistent_settings_are_refused():
     for kw, name in [({"horizon": 0}, "horizon"), ({"num_samples": 0}, "num_samples"),
                      ({"temperature": 0.0}, "temperature"), ({"temperature": -1.0}, "temperature"),
-                     ({"speed_min": 5.0}, "speed_min"), ({"dt": float("nan")}, "dt")]:
+                     ({"speed_min": 5.0}, "speed_min"), ({"dt": float("nan")}, "dt"),
+                     ({"stall_solves": -1}, "stall_solves"), ({"stall_steer": 0.0}, "stall_steer")]:
         with pytest.raises(ValueError, match=name):
             MPPI(MPPIConfig(**kw))
+
+
+def _wedged_env(seed, **mppi_fields):
+    """The car of the capped resets at 4.0 m (docs/calibration.md) as it rested in the replay of
+    plain saturating seed 2, episode 48: in contact with both right-hand corners on the wall,
+    at rest, the wheels at 0.336 rad with a full-lock command queued. Returns the env, ready
+    for its reset."""
+    env = envs.make(envs.EnvConfig(wall_radius=4.0, tyre_model="saturating"))
+    env.reset(seed=seed)
+    car, base = env.unwrapped.car, env.unwrapped.base_policy
+    for name, value in mppi_fields.items():
+        setattr(base.cfg, name, value)
+    car.state = (-3.3271207351654795, 1.9056227964634043, 0.336, 0.0, math.radians(240.25), 0.0,
+                 0.17938821143043363)
+    car.steer_buffer.extend([-0.4188, -0.4188])
+    car.contact = True
+    car.readings.extend([car._sense(0.0, 0.0)] * len(car.readings))
+    env.unwrapped.reading = car.readings[0]
+    assert env.unwrapped.indicator(car.readings[0].scan)
+    return env
+
+
+@pytest.mark.parametrize("seed", [0, 1, 6])
+def test_a_wedged_reset_steers_less_after_stall_solves_and_gets_out(seed):
+    """At rest against the wall the planner keeps choosing full lock, which swings the rear
+    overhang into the wall (tests/test_sim.py): without the stall rule seed 1 runs to the cap
+    (seeds 0 and 6 take 738 and 690 steps); with it, 400 solves at rest limit the steering to
+    +-0.21 rad and the car is out within 1 s after (433, 435 and 436 steps)."""
+    env = _wedged_env(seed)
+    commands = []
+
+    class Commands:  # on the env's logging hook, as a TickLog sits
+        def record(self, phase, reading, collision, *args, **tick):
+            if phase == "reset":
+                commands.append(np.array(tick["applied"]))
+
+        def event(self, *args, **kwargs):
+            pass
+
+    env.unwrapped.tick_log = Commands()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a reset timeout would warn
+        _, info = env.reset()
+    assert 400 < info["reset_steps"] <= 450
+    # the rule's bound from solve 401 on, until the car is restartable and the count stops
+    assert np.abs(np.array(commands[401:421])[:, 1]).max() <= 0.21 + 1e-6
+    assert np.abs(np.array(commands[:400])[:, 1]).max() > 0.4  # full lock before it
+
+
+def test_without_the_stall_rule_the_wedged_reset_runs_to_its_cap():
+    env = _wedged_env(1, stall_solves=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, info = env.reset()
+    assert info["reset_timeout"] and info["reset_steps"] == 1000
+
+
+def test_the_stall_rule_counts_only_at_rest_within_one_reset():
+    """The count runs over the solves of one env reset with |v| < 0.05 m/s, in a row or not,
+    and starts again with the next reset; below stall_solves a solve is the same as without
+    the rule (same samples, same plan)."""
+    scan = wall_ahead(0.3)  # in contact
+    a, b = MPPI(MPPIConfig(stall_solves=3), seed=5), MPPI(MPPIConfig(stall_solves=0), seed=5)
+    for p in (a, b):
+        p.recovering = True
+    for k, speed in enumerate([0.0, 0.049, 0.05, -0.3, 0.0]):
+        for p in (a, b):  # warm starts at full lock, as in the wedge
+            p.mean = np.tile([1.0, 0.4189], (p.cfg.horizon, 1))
+        same = np.array_equal(a.solve(scan, speed, 0.4), b.solve(scan, speed, 0.4))
+        assert a.stalled == [1, 2, 2, 2, 3][k]
+        assert same == (k < 4)  # the fifth solve is the third at rest: the bound applies
+    assert abs(a.mean[:, 1]).max() <= 0.21 + 1e-6
+    a.recovering = False  # the reset ended
+    a.solve(scan, 0.0, 0.0)
+    assert a.stalled == 0
 
 
 def crash_and_reset(env, headings):
