@@ -645,14 +645,14 @@ def drive_episode(env, policy) -> dict:
     """One episode driven by ``policy(reading) -> command`` (the baseline: an MPPI, which solves
     on the reading) from the env's current reading until the episode ends. Returns its return,
     length, mean speed, whether it ended in a collision and the last step's info."""
-    ep_return, ep_len, speed_sum = 0.0, 0, 0.0
+    ep_return, ep_len = 0.0, 0
     while True:
         obs, reward, terminated, truncated, info = env.step(policy(env.unwrapped.reading))
         ep_return += reward
         ep_len += 1
-        speed_sum += info["speed"]
         if terminated or truncated:
-            return {"return": ep_return, "length": ep_len, "mean_speed": speed_sum / ep_len,
+            return {"return": ep_return, "length": ep_len,
+                    "mean_speed": info["episode_stats"]["mean_speed"],
                     "collision": bool(terminated), "info": info}
 
 
@@ -705,11 +705,10 @@ def main() -> None:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
-            writer.add_scalar("charts/mean_speed", ep["mean_speed"], global_step)
-            if "episode_stats" in info:  # Sec. IV-D's failure modes: barely moving, back and forth
-                writer.add_scalar("charts/slow_share", info["episode_stats"]["slow_share"], global_step)
-                writer.add_scalar("charts/speed_sign_changes",
-                                  info["episode_stats"]["speed_sign_changes"], global_step)
+            drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth
+            writer.add_scalar("charts/mean_speed", drive["mean_speed"], global_step)
+            writer.add_scalar("charts/slow_share", drive["slow_share"], global_step)
+            writer.add_scalar("charts/speed_sign_changes", drive["speed_sign_changes"], global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             held = info.get("held")  # the car stopped itself (the episode ended truncated)

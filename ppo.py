@@ -596,7 +596,7 @@ def main() -> None:
     def new_episode(i: int, first_obs) -> None:
         obs[i] = normalize(first_obs, update=True)
         ep[i] = {"obs": [], "actions": [], "logprobs": [], "values": [], "rewards": [],
-                 "return": 0.0, "speed": 0.0}
+                 "return": 0.0}
 
     ep: list = [None] * args.num_envs
     start, start_step, ep_lengths = time.time(), global_step, []
@@ -665,7 +665,6 @@ def main() -> None:
                 e["values"].append(value[j, 0])
                 e["rewards"].append(scale_reward(i, reward, terminated or truncated))
                 e["return"] += reward
-                e["speed"] += info["speed"]
                 next_obs = normalize(next_raw, update=True)
                 if not (terminated or truncated):
                     obs[i] = next_obs
@@ -687,11 +686,10 @@ def main() -> None:
                 writer.add_scalar("charts/episodic_return", e["return"], global_step)
                 writer.add_scalar("charts/episodic_length", length, global_step)
                 writer.add_scalar("charts/collisions", collisions, global_step)
-                writer.add_scalar("charts/mean_speed", e["speed"] / length, global_step)
-                if "episode_stats" in info:  # Sec. IV-D's failure modes: barely moving, back and forth
-                    writer.add_scalar("charts/slow_share", info["episode_stats"]["slow_share"], global_step)
-                    writer.add_scalar("charts/speed_sign_changes",
-                                      info["episode_stats"]["speed_sign_changes"], global_step)
+                drive = cars[i].unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth
+                writer.add_scalar("charts/mean_speed", drive["mean_speed"], global_step)
+                writer.add_scalar("charts/slow_share", drive["slow_share"], global_step)
+                writer.add_scalar("charts/speed_sign_changes", drive["speed_sign_changes"], global_step)
                 writer.add_scalar("charts/episode", episode, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
                 writer.add_scalar("charts/driven_SPS", driven_sps, global_step)

@@ -509,7 +509,7 @@ def main() -> None:
         while episode < args.total_episodes and stop["why"] is None:
             episode += 1
             # ---- drive one episode: no learning while the car moves ----
-            ep_return, ep_len, speed_sum = 0.0, 0, 0.0
+            ep_return, ep_len = 0.0, 0
             terminated = truncated = False
             info = {}
             try:
@@ -527,7 +527,6 @@ def main() -> None:
                     global_step += 1
                     ep_return += reward
                     ep_len += 1
-                    speed_sum += info["speed"]
             except envs.RealCarUnavailable as e:  # a lost device: save what we have and stop
                 stop["why"] = f"lost the car ({e})"
             if ep_len == 0:  # stopped before the first step: no episode
@@ -597,11 +596,10 @@ def main() -> None:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
-            writer.add_scalar("charts/mean_speed", speed_sum / max(ep_len, 1), global_step)
-            if "episode_stats" in info:  # Sec. IV-D's failure modes: barely moving, back and forth
-                writer.add_scalar("charts/slow_share", info["episode_stats"]["slow_share"], global_step)
-                writer.add_scalar("charts/speed_sign_changes",
-                                  info["episode_stats"]["speed_sign_changes"], global_step)
+            drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth
+            writer.add_scalar("charts/mean_speed", drive["mean_speed"], global_step)
+            writer.add_scalar("charts/slow_share", drive["slow_share"], global_step)
+            writer.add_scalar("charts/speed_sign_changes", drive["speed_sign_changes"], global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/driven_SPS", driven_sps, global_step)

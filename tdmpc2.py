@@ -1119,7 +1119,7 @@ def main() -> None:
         while episode < args.total_episodes and not stop.requested:
             # --- drive one episode (no learning while the car moves) ---
             ep_obs, ep_act, ep_rew, ep_term = [obs], [], [], []
-            ep_return, speed_sum, stats = 0.0, 0.0, PlanStats()
+            ep_return, stats = 0.0, PlanStats()
             warmup = updates == 0  # uniform random actions until the first update
             while True:
                 if warmup:
@@ -1132,7 +1132,6 @@ def main() -> None:
                 ep_rew.append(reward)
                 ep_term.append(float(terminated))  # a truncation is not a termination
                 ep_return += reward
-                speed_sum += info["speed"]
                 if terminated or truncated or stop.requested:
                     break
             if not (terminated or truncated):  # Ctrl-C mid-episode: the episode is dropped
@@ -1169,11 +1168,10 @@ def main() -> None:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", length, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
-            writer.add_scalar("charts/mean_speed", speed_sum / length, global_step)
-            if "episode_stats" in info:  # Sec. IV-D's failure modes: barely moving, back and forth
-                writer.add_scalar("charts/slow_share", info["episode_stats"]["slow_share"], global_step)
-                writer.add_scalar("charts/speed_sign_changes",
-                                  info["episode_stats"]["speed_sign_changes"], global_step)
+            drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth
+            writer.add_scalar("charts/mean_speed", drive["mean_speed"], global_step)
+            writer.add_scalar("charts/slow_share", drive["slow_share"], global_step)
+            writer.add_scalar("charts/speed_sign_changes", drive["speed_sign_changes"], global_step)
             writer.add_scalar("charts/episode", episode, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/driven_SPS", driven_sps, global_step)

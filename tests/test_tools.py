@@ -116,7 +116,10 @@ def test_plot_from_real_runs(swept):
     table = (figs / "sweep_sim_table.md").read_text()
     row = next(l for l in table.splitlines() if l.startswith("| mppi |"))
     assert f"{ret:.1f} ± 0.0" in row
-    assert row.count("|") == 8  # method, seeds, episodes, return, collisions, stuck, minutes
+    # method, seeds, episodes, return, collisions, stuck, longest reset, minutes
+    assert row.count("|") == 9
+    longest = max(e.value for e in acc.Scalars("charts/reset_steps"))
+    assert row.split("|")[7].strip() == str(int(longest))
     assert any(l.startswith("| ppo | 1 | ") for l in table.splitlines())
 
 

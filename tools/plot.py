@@ -41,6 +41,7 @@ class Run:
     collisions: int  # cumulative terminated episodes at the end
     seconds: float  # wall-clock of the run
     stuck_resets: int  # resets that hit the reset policy's step cap (the car never got free)
+    longest_reset: int = 0  # steps of the run's longest reset (mppi.MPPIConfig.stall_solves)
     eval_folders: list[str] = field(default_factory=list)
     # per episode, where the run logged them (envs.mdp episode_stats; empty in older logs)
     mean_speed: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -91,7 +92,9 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
             ("lengths", "charts/episodic_length"))}
         runs.append(Run(method, int(seed), tb[-1], np.array([e.value for e in ret]),
                         steps, int(coll[-1].value) if coll else 0,
-                        float(seconds), sum(v >= STUCK for _, v in resets), [d for d in sorted(glob.glob(
+                        float(seconds), sum(v >= STUCK for _, v in resets),
+                        int(max((v for _, v in resets), default=0)),
+                        [d for d in sorted(glob.glob(
                             os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)],
                         driven_before=driven_before(steps, per_ep["lengths"], resets),
                         **per_ep))
@@ -121,8 +124,9 @@ def by_method(runs: list[Run]) -> dict[str, list[Run]]:
 def table(runs: list[Run], title: str) -> str:
     rows = [f"### {title}", "",
             f"| method | seeds | episodes | return, last {LAST} episodes (mean ± std over seeds) "
-            f"| collisions (mean over seeds) | stuck resets (sum) | wall-clock per run, min |",
-            "|---|---|---|---|---|---|---|"]
+            f"| collisions (mean over seeds) | stuck resets (sum) | longest reset, steps "
+            f"| wall-clock per run, min |",
+            "|---|---|---|---|---|---|---|---|"]
     for m, rs in by_method(runs).items():
         last = [r.returns[-LAST:].mean() for r in rs]
         eps = sorted({len(r.returns) for r in rs})
@@ -130,6 +134,7 @@ def table(runs: list[Run], title: str) -> str:
                     f"{'/'.join(map(str, eps))} | {np.mean(last):.1f} ± {np.std(last):.1f} | "
                     f"{np.mean([r.collisions for r in rs]):.1f} | "
                     f"{sum(r.stuck_resets for r in rs)} | "
+                    f"{max(r.longest_reset for r in rs)} | "
                     f"{np.mean([r.seconds for r in rs]) / 60:.1f} |")
     return "\n".join(rows) + "\n"
 
