@@ -287,6 +287,10 @@ def test_the_stall_rule_counts_only_at_rest_within_one_reset():
         assert a.stalled == [1, 2, 2, 2, 3][k]
         assert same == (k < 4)  # the fifth solve is the third at rest: the bound applies
     assert abs(a.mean[:, 1]).max() <= 0.21 + 1e-6
+    a.mean = np.zeros((a.cfg.horizon, 2))  # from straight ahead the bound cuts both sides
+    a.solve(scan, 0.0, 0.0)
+    steer = a.by_shape[(a.cfg.horizon, a.cfg.num_samples)].actions[:, 1]
+    assert steer.min() == pytest.approx(-0.21) and steer.max() == pytest.approx(0.21)
     a.recovering = False  # the reset ended
     a.solve(scan, 0.0, 0.0)
     assert a.stalled == 0
