@@ -88,6 +88,10 @@ TARGETS = {
     # the joystick event codec and reader thread (its tests on a pseudo-terminal)
     "gamepad": ("hardware/gamepad.py", ["tests/test_gamepad.py", "tests/test_car.py", "-k",
                                         "joystick or gamepad"], None),
+    # the real car's control loop and its safety (watchdog, clamps, holds, the stop on every
+    # exit path) against the emulated devices of tests/test_car.py, in real time: slow (its
+    # tests take about 35 s a pass, most of it waiting on 20 ms ticks)
+    "car": ("hardware/car.py", ["tests/test_car.py", "-k", "not joystick_event_codec"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
