@@ -233,7 +233,12 @@ def test_an_unplugged_vesc_is_a_lost_device():
             car.step(1.0, 0.0)
         assert str(again.value) == str(err)  # the first loss, recorded once
         frames = len(traceback.extract_tb(again.value.__traceback__))
-        assert frames <= 4, traceback.format_exception(again.value)  # not grown by each brake
+        with pytest.raises(DeviceLost) as third:
+            car.step(1.0, 0.0)
+        # not grown by each raise (a stored exception re-raised as is collects every raise's
+        # frames; compared, not counted, so a tracer's extra frames do not matter)
+        assert len(traceback.extract_tb(third.value.__traceback__)) == frames, \
+            traceback.format_exception(third.value)
         assert again.value.__suppress_context__  # no chain of contexts either
     finally:
         car.close()
