@@ -90,8 +90,11 @@ TARGETS = {
                                         "joystick or gamepad"], None),
     # the real car's control loop and its safety (watchdog, clamps, holds, the stop on every
     # exit path) against the emulated devices of tests/test_car.py, in real time: slow (its
-    # tests take about 35 s a pass, most of it waiting on 20 ms ticks)
-    "car": ("hardware/car.py", ["tests/test_car.py", "-k", "not joystick_event_codec"], None),
+    # tests take about 35 s a pass, most of it waiting on 20 ms ticks). Not the tests that
+    # drive the car from a child process (signals, a frozen process): mutmut's trampolines in
+    # the child hang its SIGINT path, and it cannot see what a child covers anyway
+    "car": ("hardware/car.py", ["tests/test_car.py", "-k", "not joystick_event_codec and not "
+                                "signals_and_an_unhandled and not frozen_process"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
                                   "bad_settings or accepted or refused"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
