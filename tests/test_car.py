@@ -724,3 +724,87 @@ def test_resume_takes_the_devices_from_the_command_line_and_notes_what_it_ignore
         "note: --save-model False is ignored on --resume: the run keeps True from its checkpoint",
         "note: --env.max-episode-steps 300 is ignored on --resume: the run keeps 500 from its "
         "checkpoint"]
+
+
+def _logged_sends(car):
+    """(time sent, command id) of every frame the host sends from now on."""
+    from hardware import vesc
+    sent, send = [], car.vesc.send
+
+    def logged_send(data):
+        t = time.monotonic()
+        send(data)
+        sent.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
+
+    car.vesc.send = logged_send
+    return sent
+
+
+def test_a_pause_between_steps_brakes_drops_the_stale_command_and_ends_the_episode(rig, capsys):
+    """In process (the frozen-process tests run a child): the learner stops between two
+    steps for longer than the pause limit (25 periods in these tests); the next step sends no
+    drive command, brakes, and returns a fresh reading marked held with the reason; the step
+    after it drives again."""
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    sent = _logged_sends(car)
+    time.sleep(0.5 + 0.3)  # past the 0.5 s limit
+    t = time.monotonic()
+    r = car.step(1.0, 0.0)
+    assert r.held.startswith("the control loop paused for ") and "(limit 0.50 s;" in r.held
+    assert float(r.held.split()[5]) >= 0.8
+    assert not [s for s, c in sent if c == vesc.SET_RPM]  # the stale command was dropped
+    assert [s for s, c in sent if c == vesc.SET_CURRENT_BRAKE and s >= t]
+    assert car.pauses == 1 and car.info()["pauses"] == 1
+    assert f"car braked, episode ended: {r.held}" in capsys.readouterr().out
+    again = car.step(1.0, 0.0)
+    assert not again.held and [s for s, c in sent if c == vesc.SET_RPM]
+    assert car.pauses == 1
+
+
+def test_the_sigterm_handler_marks_the_command_stale_and_unwinds(rig):
+    """The handler itself (a child process gets the real signal in
+    test_signals_and_an_unhandled_exception_stop_the_car): it raises Terminated, and the
+    watchdog brakes within two periods of the last command, as after a stall."""
+    from hardware import vesc
+    from hardware.car import Terminated
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    sent = _logged_sends(car)
+    t = time.monotonic()  # within a period of the last command
+    with pytest.raises(Terminated, match="^SIGTERM received: stopping the car$"):
+        car._on_sigterm(signal.SIGTERM, None)
+    time.sleep(0.1)
+    brakes = [s for s, c in sent if c == vesc.SET_CURRENT_BRAKE and s > t]
+    assert brakes and brakes[0] - t < 2 * PERIOD
+    assert car.info()["watchdog_trips"] == 0  # a hold asked for, not a stall
+
+
+def test_info_reports_the_loop_statistics(rig):
+    emu, car = rig
+    fresh = type(car)(car.cfg)  # not connected: no devices, no ticks
+    assert fresh.info() == {"loop_jitter_ms": 0.0, "loop_jitter_max_ms": 0.0,
+                            "loop_overruns": 0, "watchdog_trips": 0, "scan_age_ms": pytest.approx(
+                                math.nan, nan_ok=True), "pauses": 0, "interventions": 0,
+                            "manual_steps": 0, "vesc_crc_errors": 0, "lidar_errors": 0}
+    car.start(0)
+    for _ in range(10):
+        car.step(1.0, 0.0)
+    time.sleep(0.15)  # one stall: a watchdog trip
+    car.step(1.0, 0.0)
+    i = car.info()
+    assert car.ticks == 11 and i["watchdog_trips"] == 1
+    assert i["loop_jitter_ms"] == pytest.approx(1e3 * car._jitter_sum / 11)
+    assert 0 <= i["loop_jitter_ms"] <= i["loop_jitter_max_ms"] < 20
+    assert i["loop_jitter_max_ms"] == pytest.approx(1e3 * car._jitter_max)
+    assert 0 < i["scan_age_ms"] < 500  # the scan of the last reading, in ms
+    assert i["scan_age_ms"] == pytest.approx(1e3 * car._scan_age)
+    assert i["loop_overruns"] == car.overruns >= 1  # the stalled step missed its tick
+    assert (i["pauses"], i["interventions"], i["manual_steps"]) == (0, 0, 0)
+    assert i["vesc_crc_errors"] == car.vesc.decoder.crc_errors == 0
+    assert i["lidar_errors"] == car.lidar.errors == 0
