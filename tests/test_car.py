@@ -808,3 +808,55 @@ def test_info_reports_the_loop_statistics(rig):
     assert (i["pauses"], i["interventions"], i["manual_steps"]) == (0, 0, 0)
     assert i["vesc_crc_errors"] == car.vesc.decoder.crc_errors == 0
     assert i["lidar_errors"] == car.lidar.errors == 0
+
+
+def _circle(car, steps=50):
+    """A left circle at 1 m/s: at least ``steps`` readings, the last 10 at speed (the emulated
+    physics runs in real time, slower on a loaded machine)."""
+    car.start(0)
+    r = [car.step(1.0, 0.3) for _ in range(steps)]
+    while len(r) < 300 and not all(abs(x.speed - 1.0) < 0.05 for x in r[-10:]):
+        r.append(car.step(1.0, 0.3))
+    return r
+
+
+@pytest.mark.parametrize("rig", [{}, {"yaw_rate_sign": -1.0, "accel_x_sign": -1.0,
+                                      "accel_y_sign": -1.0, "lidar_upside_down": True}],
+                         indirect=True)
+def test_imu_readings_in_si_units_with_the_mounting_signs(rig):
+    """A left circle at 1 m/s: the IMU's gyro (deg/s) and accelerations (g) read as rad/s and
+    m/s^2, counter-clockwise and leftwards positive; each mounting sign flips its reading, and
+    an upside-down LiDAR's scan is reversed (the inner wall, on the left, stays on the left)."""
+    emu, car = rig
+    flip = car.cfg.yaw_rate_sign
+    drive = _circle(car)
+    assert max(flip * x.accel_x for x in drive[:15]) > 1.0  # speeding up: forwards
+    r = drive[-10:]
+    v = np.mean([x.speed for x in r])
+    yaw = flip * np.mean([x.yaw_rate for x in r])
+    ay = flip * np.mean([x.accel_y for x in r])
+    ax = flip * np.mean([x.accel_x for x in r])
+    assert v == pytest.approx(1.0, abs=0.1)
+    assert 0.3 < yaw < 1.0  # rad/s (a deg/s reading would be 57 times this)
+    assert ay == pytest.approx(v * yaw, abs=0.25) and ay > 0.3  # m/s^2 (not g)
+    assert abs(ax) < 0.3  # steady speed
+    # the nearest return: the outer wall to the right at the start pose, the scan's
+    # right-hand half (beams below 540) as mounted; reversed upside down
+    scan = r[-1].scan
+    assert (int(np.nanargmin(scan)) < 540) == (flip > 0)
+
+
+@pytest.mark.parametrize("rig", [{"imu": False}], indirect=True)
+def test_without_the_imu_the_rates_come_from_the_odometry(rig):
+    """--real-car.no-imu: yaw rate v tan(steering) / wheelbase, longitudinal acceleration the
+    change of the wheel speed over a period, lateral v times the yaw rate; no IMU request."""
+    from hardware import vesc
+    emu, car = rig
+    sent = _logged_sends(car)
+    r = _circle(car, 30)
+    for prev, x in zip(r[-10:-1], r[-9:]):
+        assert x.yaw_rate == pytest.approx(x.speed * math.tan(x.steering) / 0.33)
+        assert x.accel_x == pytest.approx((x.speed - prev.speed) / PERIOD)
+        assert x.accel_y == pytest.approx(x.speed * x.yaw_rate)
+    assert 0.5 < r[-1].yaw_rate < 1.2
+    assert not [c for _, c in sent if c == vesc.GET_IMU_DATA]
