@@ -3,6 +3,7 @@
 and every bad-data / lost-device path stopping the car with a clear error."""
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -73,6 +74,7 @@ def test_steps_run_at_20ms_and_read_the_simulated_car(rig):
     # loaded machine makes the odd tick late; overruns are counted, not hidden)
     assert 40 * PERIOD - 0.005 <= elapsed <= (40 + info["loop_overruns"]) * PERIOD + 0.1
     assert np.median(np.diff([x.stamp for x in readings])) == pytest.approx(PERIOD, abs=0.0015)
+    assert 0 < readings[0].stamp < 30  # s since the car was made
     assert info["loop_overruns"] < 10 and info["loop_jitter_ms"] < 10
     r = readings[-1]
     # wheel speed from ERPM (the sim's speed controller has reached the 1 m/s commanded),
@@ -202,9 +204,24 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
          "corrupt_vesc": lambda: setattr(emu.vesc, "corrupt_next", 10 ** 6),
          "mute_vesc": lambda: setattr(emu.vesc, "mute", True),
          "freeze_imu": lambda: setattr(emu.vesc, "freeze_imu", True)}[fault]()
+        steps = []
+        step = car.step
+        car.step = lambda *a: (steps.append(1), step(*a))[1]
         err, took = _drive_until_fault(car)
+        car.step = step
         assert isinstance(err, kind) and text in str(err), str(err)
         assert isinstance(err, envs.RealCarUnavailable)  # what the scripts catch
+        msg = str(err)
+        if fault == "stall_lidar":  # its age and limit in ms
+            age = re.fullmatch(r"stale LiDAR scan: the newest is (\d+) ms old \(limit 100 ms\)", msg)
+            assert age and 100 < int(age.group(1)) < 1000, msg
+        if fault == "mute_vesc":
+            age = re.fullmatch(r"no fresh VESC values \(GET_VALUES\) from the VESC on \S+ for "
+                               r"(\d+) ms", msg)
+            assert age and 100 < int(age.group(1)) < 1000, msg
+        if fault == "freeze_imu":  # 10 identical readings after the first frozen one
+            assert msg == "dead IMU: identical IMU data for 10 readings"
+            assert 10 <= len(steps) <= 13
         assert took < 1.0
         time.sleep(0.05)  # let the emulator log what arrived
         brakes = brakes_after(emu, t)
@@ -860,3 +877,31 @@ def test_without_the_imu_the_rates_come_from_the_odometry(rig):
         assert x.accel_y == pytest.approx(x.speed * x.yaw_rate)
     assert 0.5 < r[-1].yaw_rate < 1.2
     assert not [c for _, c in sent if c == vesc.GET_IMU_DATA]
+
+
+def test_the_car_takes_sigterm_while_connected_and_gives_it_back():
+    """In the main thread with SIGTERM at its default, connecting installs the car's handler
+    and closing restores the default; a handler of the program's own is left alone. A closed
+    car cannot be connected again."""
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    emu = Emulators()
+    emu.gamepad.press(DEADMAN)
+    try:
+        car = envs.real.make_real_car(config(emu), envs.EnvConfig())
+        assert car.connected and signal.getsignal(signal.SIGTERM) == car._on_sigterm
+        car.close()
+        assert not car.connected and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        with pytest.raises(RealCarUnavailable, match="^the real car was closed; build a new env$"):
+            car.connect()
+
+        def own(signum, frame):
+            pass
+
+        signal.signal(signal.SIGTERM, own)
+        car = envs.real.make_real_car(config(emu), envs.EnvConfig())
+        assert signal.getsignal(signal.SIGTERM) is own
+        car.close()
+        assert signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        emu.close()
