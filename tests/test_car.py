@@ -60,6 +60,7 @@ def test_start_never_moves_and_the_watchdog_keeps_the_vesc_fed(rig):
     assert len(gaps) >= 10 and np.median(gaps) == pytest.approx(PERIOD, abs=0.002)
     assert gaps.max() < 0.1
     assert r.speed == 0.0 and emu.car.speed == 0.0 and not emu.car.timed_out
+    assert r.steering == 0.0  # no command yet: the wheels as the servo's centre puts them
     assert r.scan.shape == (1081,) and 0.5 < np.nanmin(r.scan) < 1.5
 
 
@@ -870,6 +871,9 @@ def test_without_the_imu_the_rates_come_from_the_odometry(rig):
     from hardware import vesc
     emu, car = rig
     sent = _logged_sends(car)
+    first = car.start(0)  # at rest, wheels straight: no rate, no acceleration
+    assert (first.speed, first.steering, first.yaw_rate, first.accel_x, first.accel_y) == (
+        0.0, 0.0, 0.0, 0.0, 0.0)
     r = _circle(car, 30)
     for prev, x in zip(r[-10:-1], r[-9:]):
         assert x.yaw_rate == pytest.approx(x.speed * math.tan(x.steering) / 0.33)
