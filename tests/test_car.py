@@ -909,3 +909,26 @@ def test_the_car_takes_sigterm_while_connected_and_gives_it_back():
     finally:
         signal.signal(signal.SIGTERM, old)
         emu.close()
+
+
+def test_close_at_rest_returns_at_once_and_resume_follows_the_deadman_within_a_tick(rig, capsys):
+    """close() brakes only until the wheels read still (here at once, not its 1.5 s
+    stop_timeout); resume() waits while the deadman is released, says so, and drives on within
+    a period or two of the press."""
+    emu, car = rig
+    car.start(0)
+    emu.gamepad.release(DEADMAN)
+    done = {}
+    waiter = threading.Thread(target=lambda: done.setdefault("t", (car.resume(),
+                                                                   time.monotonic())))
+    waiter.start()
+    time.sleep(0.3)
+    assert "t" not in done  # still waiting, braked
+    pressed = emu.gamepad.press(DEADMAN)
+    waiter.join(timeout=2.0)
+    assert done["t"][1] - pressed < 0.2
+    assert "waiting for the deadman: hold button 5 to drive (button 4 drives by hand)" \
+        in capsys.readouterr().out
+    t = time.monotonic()
+    car.close()
+    assert time.monotonic() - t < 0.5
