@@ -71,18 +71,11 @@ class Args:
 
 def preset(args, size: int) -> "tdmpc2.Args":
     """tdmpc2.py's Args at one model preset with the --set overrides, validated."""
-    fields = {f.name: f for f in tdmpc2.dataclasses.fields(tdmpc2.Args)}
-    kw = {}
-    for item in args.set:
-        name, sep, value = item.partition("=")
-        if not sep or name not in fields:
-            sys.exit(f"error: --set {item!r}: expected FIELD=VALUE with FIELD one of "
-                     f"tdmpc2.py's Args fields")
-        kind = type(getattr(tdmpc2.Args(), name))
-        try:
-            kw[name] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
-        except ValueError:
-            sys.exit(f"error: --set {item!r}: {value!r} is not a {kind.__name__}")
+    from envs.config import parse_overrides
+    try:
+        kw = parse_overrides(tdmpc2.Args, args.set, "--set")
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     a = tdmpc2.Args(model_size=size, **kw)
     tdmpc2.validate(a)
     return a

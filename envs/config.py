@@ -124,3 +124,23 @@ class EnvConfig:
 def _flag(name: str) -> str:
     """A field's command-line spelling under --env (tyro writes underscores as dashes)."""
     return name.replace("_", "-")
+
+
+def parse_overrides(cls, items: list[str], flag: str) -> dict:
+    """``FIELD=VALUE`` strings (tools/calibrate.py --mppi / --env, benchmarks/bench_tdmpc2.py
+    --set) -> keyword arguments of the dataclass ``cls``, each value parsed as the type of the
+    field's default (a bool from 1 / true / yes). A bad item raises ValueError naming ``flag``."""
+    known = {f.name for f in fields(cls)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in known:
+            raise ValueError(f"{flag} {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{cls.__name__}'s fields")
+        kind = type(getattr(cls(), name))
+        try:
+            out[name] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        except ValueError:
+            raise ValueError(f"{flag} {item!r}: {value!r} is not a {kind.__name__}") from None
+    return out

@@ -31,3 +31,31 @@ def test_last_accepted_values(kw):
 def test_first_refused_values(kw, message):
     with pytest.raises(ValueError, match=message):
         EnvConfig(**kw).validate()
+
+
+def test_field_overrides_parse_as_the_fields_types():
+    from dataclasses import dataclass
+
+    from envs.config import parse_overrides
+
+    @dataclass
+    class C:
+        rate: float = 0.5
+        count: int = 3
+        on: bool = True
+        name: str = "a"
+
+    assert parse_overrides(C, ["rate=2", "count=7", "on=no", "name=b"], "--x") == {
+        "rate": 2.0, "count": 7, "on": False, "name": "b"}
+    assert parse_overrides(C, ["on=TRUE"], "--x") == {"on": True}
+    assert parse_overrides(C, ["on=1", " count =4"], "--x") == {"on": True, "count": 4}
+    assert type(parse_overrides(C, ["rate=2"], "--x")["rate"]) is float
+    assert parse_overrides(C, [], "--x") == {}
+    with pytest.raises(ValueError, match=r"^--x 'nope=1': expected FIELD=VALUE with FIELD one "
+                                         r"of C's fields$"):
+        parse_overrides(C, ["nope=1"], "--x")
+    with pytest.raises(ValueError, match="expected FIELD=VALUE"):
+        parse_overrides(C, ["rate"], "--x")
+    with pytest.raises(ValueError, match=r"^--x 'count=2.5': '2.5' is not a int$"):
+        parse_overrides(C, ["count=2.5"], "--x")
+    assert parse_overrides(EnvConfig, ["wall-radius=3.5"], "--env") == {"wall_radius": 3.5}

@@ -93,21 +93,13 @@ def parse(argv=None) -> argparse.Namespace:
 
 def _fields(p, flag, items, module, cls) -> dict:
     """FIELD=VALUE strings -> a dict, with each value parsed as the field's type."""
-    import dataclasses
     import importlib
-    known = {f.name: f for f in dataclasses.fields(getattr(importlib.import_module(module), cls))}
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        name = name.strip().replace("-", "_")
-        if not sep or name not in known:
-            p.error(f"{flag} {item!r}: expected FIELD=VALUE with FIELD one of {cls}'s fields")
-        kind = type(getattr(getattr(importlib.import_module(module), cls)(), name))
-        try:
-            out[name] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
-        except ValueError:
-            p.error(f"{flag} {item!r}: {value!r} is not a {kind.__name__}")
-    return out
+
+    from envs.config import parse_overrides
+    try:
+        return parse_overrides(getattr(importlib.import_module(module), cls), items, flag)
+    except ValueError as e:
+        p.error(str(e))
 
 
 def cell_name(setting: str, radius: float, tyre: str, seed: int) -> str:
