@@ -102,6 +102,8 @@ def test_commands_are_clamped_and_nan_brakes(rig):
     car.step(math.nan, 0.0)
     assert len(emu.vesc.commands({"SET_RPM"})) == 2 and brakes_after(emu, t)
     assert car.nonfinite_commands == 1
+    car.step(0.0, math.inf)
+    assert car.nonfinite_commands == 2 and len(emu.vesc.commands({"SET_RPM"})) == 2
 
 
 def test_watchdog_brakes_within_two_control_periods_when_the_learner_stalls(rig):
@@ -781,6 +783,8 @@ def test_a_pause_between_steps_brakes_drops_the_stale_command_and_ends_the_episo
     again = car.step(1.0, 0.0)
     assert not again.held and [s for s, c in sent if c == vesc.SET_RPM]
     assert car.pauses == 1
+    time.sleep(0.8)  # a second pause counts on
+    assert car.step(1.0, 0.0).held and car.info()["pauses"] == 2
 
 
 def test_the_sigterm_handler_marks_the_command_stale_and_unwinds(rig):
@@ -932,3 +936,19 @@ def test_close_at_rest_returns_at_once_and_resume_follows_the_deadman_within_a_t
     t = time.monotonic()
     car.close()
     assert time.monotonic() - t < 0.5
+
+
+@pytest.mark.parametrize("rig", [{"speed_to_erpm_offset": 50.0, "steering_to_servo_offset": 0.55,
+                                  "odometry_sign": -1.0}], indirect=True)
+def test_the_calibration_offsets_and_the_odometry_sign_reach_the_wire(rig):
+    """The stock VESC calibration's offsets go into every command, and the odometry sign into
+    the speed read back (a motor wired the other way round reads forward as negative)."""
+    emu, car = rig
+    first = car.start(0)
+    assert first.steering == 0.0
+    r = [car.step(1.0, 0.0) for _ in range(40)]
+    rpm = {v for _, _, v in emu.vesc.commands({"SET_RPM"})}
+    servo = {v for _, _, v in emu.vesc.commands({"SET_SERVO_POS"})}
+    assert rpm == {4614 + 50} and servo == {0.55}
+    assert r[-1].steering == pytest.approx(0.0, abs=1e-9)
+    assert r[-1].speed == pytest.approx(-1.0, abs=0.1)  # 1 m/s forward, read with the sign
