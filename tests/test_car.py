@@ -922,6 +922,9 @@ def test_close_at_rest_returns_at_once_and_resume_follows_the_deadman_within_a_t
     emu, car = rig
     car.start(0)
     emu.gamepad.release(DEADMAN)
+    deadline = time.monotonic() + 3.0  # the gamepad's thread reads the release when it runs
+    while car.gamepad.button(DEADMAN) and time.monotonic() < deadline:
+        time.sleep(0.01)
     done = {}
     waiter = threading.Thread(target=lambda: done.setdefault("t", (car.resume(),
                                                                    time.monotonic())))
