@@ -45,6 +45,20 @@ def rig(request):
     emu.close()
 
 
+def _logged_sends(car):
+    """(time sent, command id) of every frame the host sends from now on."""
+    from hardware import vesc
+    sent, send = [], car.vesc.send
+
+    def logged_send(data):
+        t = time.monotonic()
+        send(data)
+        sent.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
+
+    car.vesc.send = logged_send
+    return sent
+
+
 def brakes_after(emu, t):
     return [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
 
@@ -112,14 +126,7 @@ def test_watchdog_brakes_within_two_control_periods_when_the_learner_stalls(rig)
     # when the host sent each command (the emulator's arrival times lag by however late its
     # thread gets to read them on a loaded machine)
     from hardware import vesc
-    sent, send = [], car.vesc.send
-
-    def logged_send(data):
-        t = time.monotonic()
-        send(data)
-        sent.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
-
-    car.vesc.send = logged_send
+    sent = _logged_sends(car)
     latencies = []
     for _ in range(5):
         for _ in range(5):
@@ -597,17 +604,7 @@ def test_joystick_event_codec_known_bytes():
 @pytest.fixture
 def sent(rig):
     """When the host sent each VESC command (id), by wrapping the serial port's send."""
-    from hardware import vesc
-    emu, car = rig
-    log, send = [], car.vesc.send
-
-    def logged_send(data):
-        t = time.monotonic()
-        send(data)
-        log.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
-
-    car.vesc.send = logged_send
-    return log
+    return _logged_sends(rig[1])
 
 
 def test_releasing_the_deadman_brakes_within_a_period_and_ends_the_episode(rig, sent):
@@ -744,20 +741,6 @@ def test_resume_takes_the_devices_from_the_command_line_and_notes_what_it_ignore
         "note: --save-model False is ignored on --resume: the run keeps True from its checkpoint",
         "note: --env.max-episode-steps 300 is ignored on --resume: the run keeps 500 from its "
         "checkpoint"]
-
-
-def _logged_sends(car):
-    """(time sent, command id) of every frame the host sends from now on."""
-    from hardware import vesc
-    sent, send = [], car.vesc.send
-
-    def logged_send(data):
-        t = time.monotonic()
-        send(data)
-        sent.extend((t, p[0]) for p in vesc.FrameDecoder().feed(data))
-
-    car.vesc.send = logged_send
-    return sent
 
 
 def test_a_pause_between_steps_brakes_drops_the_stale_command_and_ends_the_episode(rig, capsys):
