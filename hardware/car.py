@@ -9,7 +9,9 @@ the wheel speed, the IMU). Safety does not depend on the learner:
   periods, and keeps braking every period (the firmware's own timeout only coasts, after 1 s);
   while the learner updates between episodes (``hold``) that is what holds the car still;
 - a stale scan, stale or frozen IMU / VESC data, CRC failures or a lost device brake at once
-  and raise a ``CarFault`` (a ``RealCarUnavailable``) at the next step;
+  and raise a ``CarFault`` (a ``RealCarUnavailable``) at the next step; a broken LiDAR
+  stream brakes at once and ends the episode (``held``) while the client reconnects, and the
+  next episode starts on a live scan (a reconnect that fails is a lost device);
 - a pause of the loop's monotonic clock longer than ``pause_periods`` (5) control periods (the
   whole process stopped: SIGSTOP, swap, a debugger; its watchdog thread stopped with it) brakes,
   drops the command computed before it (checked again right before and after the write), drains
@@ -388,11 +390,9 @@ class RealCar:
         if now - self._tick > self._pause_limit:
             self._pause(now - self._tick)
             return None
-        deadline = self._tick + self.period
-        if now > deadline - REQUEST_LEAD:  # the learner missed this tick: take the next one
+        deadline, missed = next_deadline(self._tick, now, self.period)
+        if missed:
             self.overruns += 1
-            deadline = self._tick + self.period * math.ceil((now + REQUEST_LEAD - self._tick)
-                                                            / self.period)
         _sleep_until(deadline - REQUEST_LEAD)
         seq = self.vesc.seq
         self._request_sensors()
@@ -481,8 +481,9 @@ class RealCar:
         self._hold_now()
 
     def _lidar_drop(self, why: str) -> None:
-        """The scan stream broke (the client reconnects): no driving blind meanwhile."""
-        self._hold_now()
+        """The scan stream broke (the client reconnects): no driving blind meanwhile. Brake
+        now and end the episode; the next one starts on a live scan (``_fresh_reading``)."""
+        self._hold(f"the LiDAR stream broke ({why}); reconnecting")
 
     def _fault(self, err: CarFault):
         if self._error is None:
@@ -519,6 +520,17 @@ class RealCar:
             self._old_sigterm = None
         self.connected = False
         self._closed = True
+
+
+def next_deadline(tick: float, now: float, period: float,
+                  lead: float = REQUEST_LEAD) -> tuple[float, bool]:
+    """The tick that a step at ``now`` reads (the last one was ``tick``), and whether it missed
+    the next one: a tick needs ``lead`` seconds to ask the VESC for its values, so a step later
+    than that takes the first tick on the grid that still leaves ``lead``."""
+    deadline = tick + period
+    if now <= deadline - lead:
+        return deadline, False
+    return tick + period * math.ceil((now + lead - tick) / period), True
 
 
 def _sleep_until(t: float) -> None:

@@ -28,7 +28,7 @@ import threading
 import time
 import tty
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -145,8 +145,11 @@ class VescEmulator:
         self.log_lock = threading.Lock()
         self.rng = np.random.default_rng(seed)
         self.corrupt_next = 0     # corrupt the CRC of this many replies
+        self.then_mute = False    # after those, answer nothing (a cable going bad)
         self.freeze_imu = False   # repeat the last IMU reply bit for bit (a dead IMU)
         self.mute = False         # answer nothing (telemetry lost, port still open)
+        self.ignore: set[str] = set()  # requests it does not answer ("GET_IMU_DATA": no IMU)
+        self.nan_imu = False      # IMU replies with non-finite readings (a broken IMU)
         self._last_imu: vesc.Imu | None = None
         self._stop = threading.Event()
         self.unplugged = False
@@ -184,11 +187,12 @@ class VescEmulator:
                 with self.log_lock:
                     self.log.append((now, name, value))
                 self.car.command(name, value)
-                reply = self._reply(name, value)
+                reply = None if name in self.ignore else self._reply(name, value)
                 if reply is not None and not self.mute:
                     frame = vesc.frame(reply)
                     if self.corrupt_next > 0:
                         self.corrupt_next -= 1
+                        self.mute = self.then_mute and self.corrupt_next == 0
                         frame = frame[:-3] + bytes((frame[-3] ^ 0x5A,)) + frame[-2:]
                     try:
                         os.write(self.master, frame)
@@ -225,6 +229,8 @@ class VescEmulator:
                                mag_z=0.0, q0=math.cos(yaw / 2), q1=0.0, q2=0.0,
                                q3=math.sin(yaw / 2))
                 self._last_imu = imu
+            if self.nan_imu:
+                imu = replace(imu, acc_x=math.nan, gyro_z=math.nan)
             cid = 0 if self.fw >= (6, 5) else None
             return vesc.encode_imu(imu, int(value), cid)
         return None
@@ -268,6 +274,15 @@ class UstEmulator:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._accept, name="emu-ust", daemon=True)
         self._thread.start()
+
+    def drop(self) -> None:
+        """The connection breaks (a loose cable, a switch reboot); the sensor stays up and
+        accepts the client's reconnect."""
+        for s in list(self.clients):
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
 
     def kill(self) -> None:
         """The sensor is gone: close the server and every connection."""
@@ -565,10 +580,11 @@ class Emulators:
     """Both devices over one emulated car; ``flags`` are the script flags to pass."""
 
     def __init__(self, env_cfg=None, seed: int = 0, lidar_port: int = 0,
-                 layout: int = vesc.VALUES_LEN, chunk: int = 0):
+                 layout: int = vesc.VALUES_LEN, chunk: int = 0, lidar_host: str = "127.0.0.1"):
         self.car = EmulatedCar(env_cfg, seed)
         self.vesc = VescEmulator(self.car, layout=layout, seed=seed)
-        self.ust = UstEmulator(self.car, port=lidar_port, chunk=chunk, seed=seed)
+        self.ust = UstEmulator(self.car, host=lidar_host, port=lidar_port, chunk=chunk,
+                               seed=seed)
         self.gamepad = EmulatedGamepad()
 
     @property

@@ -194,11 +194,13 @@ def _drive_until_fault(car, steps=100):
 
 
 @pytest.mark.parametrize("fault, kind, text, limits", [
-    ("kill_lidar", (SensorFault, DeviceLost), "LiDAR", {}),
+    ("kill_lidar", DeviceLost, "LiDAR", {}),
     ("stall_lidar", SensorFault, "stale LiDAR scan", {"scan_timeout": 0.1}),  # the default
     ("corrupt_vesc", SensorFault, "failed their CRC", {}),
     ("mute_vesc", SensorFault, "no fresh VESC values", {"sensor_timeout": 0.1}),
     ("freeze_imu", SensorFault, "dead IMU", {}),
+    ("mute_imu", SensorFault, "no fresh IMU data", {"sensor_timeout": 0.1}),
+    ("nan_imu", SensorFault, "dead IMU", {}),
 ])
 def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, text, limits):
     emu = Emulators()
@@ -213,7 +215,9 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
         {"kill_lidar": emu.ust.kill, "stall_lidar": lambda: setattr(emu.ust, "stall", True),
          "corrupt_vesc": lambda: setattr(emu.vesc, "corrupt_next", 10 ** 6),
          "mute_vesc": lambda: setattr(emu.vesc, "mute", True),
-         "freeze_imu": lambda: setattr(emu.vesc, "freeze_imu", True)}[fault]()
+         "freeze_imu": lambda: setattr(emu.vesc, "freeze_imu", True),
+         "mute_imu": lambda: emu.vesc.ignore.add("GET_IMU_DATA"),
+         "nan_imu": lambda: setattr(emu.vesc, "nan_imu", True)}[fault]()
         steps = []
         step = car.step
         car.step = lambda *a: (steps.append(1), step(*a))[1]
@@ -229,6 +233,17 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
             age = re.fullmatch(r"no fresh VESC values \(GET_VALUES\) from the VESC on \S+ for "
                                r"(\d+) ms", msg)
             assert age and 100 < int(age.group(1)) < 1000, msg
+        if fault == "kill_lidar":  # the reader's reconnects failed: a lost device, not a stale
+            # scan (the client reports it at once, well before the scan would go stale)
+            assert re.fullmatch(rf"LiDAR at 127\.0\.0\.1:{emu.ust.port} lost \(.*"
+                                rf"reconnect 3/3: .*\)", msg), msg
+        if fault == "mute_imu":
+            age = re.fullmatch(r"no fresh IMU data \(dead IMU\?\) from the VESC on \S+ for "
+                               r"(\d+) ms", msg)
+            assert age and 100 < int(age.group(1)) < 1000, msg
+        if fault == "nan_imu":  # acc_x and gyro_z were NaN: the sample as the VESC sent it
+            assert re.fullmatch(r"dead IMU: non-finite IMU data \(nan, \S+, \S+, \S+, \S+, "
+                                r"nan\)", msg), msg
         if fault == "freeze_imu":  # 10 identical readings after the first frozen one
             assert msg == "dead IMU: identical IMU data for 10 readings"
             assert 10 <= len(steps) <= 13
@@ -654,19 +669,25 @@ def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
         time.sleep(0.001)
     r = car.step(3.0, 0.0)           # the learner's command is dropped
     assert r.held == f"takeover: the operator drives (button {TAKEOVER})"
+    t1, steps1 = time.monotonic(), car.manual_steps
     time.sleep(0.3)
+    t2, steps2 = time.monotonic(), car.manual_steps
     manual = [e for e in emu.vesc.commands({"SET_RPM", "SET_SERVO_POS"}) if e[0] > t]
     rpm = [v for _, name, v in manual if name == "SET_RPM"]
     servo = [v for _, name, v in manual if name == "SET_SERVO_POS"]
     assert len(rpm) >= 5 and set(rpm) == {4614}  # every period, from the watchdog thread
     assert set(servo) == {round(-1.2135 * 0.17 + 0.5304, 3)}
+    # one manual step per command sent (at most one a period), and no brake between them
+    assert 5 <= steps2 - steps1 <= (t2 - t1) / PERIOD + 2
+    assert not [x for x in brakes_after(emu, t1 + 0.05) if x < t2]
     emu.gamepad.move(1, -1.0)        # full stick, 2 m/s ...
     car.cfg.manual_speed = 5.0       # ... or more: clamped like every command (3 m/s)
     time.sleep(0.1)
     assert emu.vesc.commands({"SET_RPM"})[-1][2] == round(3.0 * 4614)
     info = car.info()
     assert info["interventions"] == 1 and info["manual_steps"] >= 15
-    waiting = threading.Thread(target=car.resume)
+    resumed = []
+    waiting = threading.Thread(target=lambda: resumed.append(car.resume()))
     waiting.start()
     time.sleep(0.1)
     assert waiting.is_alive()        # the learner waits while the operator drives
@@ -675,7 +696,38 @@ def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
     assert brakes_after(emu, t)      # letting go of the sticks' button brakes
     waiting.join(timeout=2)
     assert not waiting.is_alive()    # the deadman is still held: the learner goes on
+    # the episode starts where the operator left the wheels: the sticks' last steering
+    assert resumed[0].steering == pytest.approx(0.17, abs=2e-3)
     assert not car.step(1.0, 0.0).held and car.info()["interventions"] == 1
+    car.hold()                       # the learner updates; the sticks are still deflected
+    t = time.monotonic()
+    time.sleep(0.2)
+    assert not [e for e in emu.vesc.commands({"SET_RPM"}) if e[0] > t]  # braked, not driven
+    assert len(brakes_after(emu, t)) >= 5
+    emu.gamepad.press(TAKEOVER)      # a second takeover is a second intervention
+    deadline = time.monotonic() + 2
+    while car.info()["interventions"] < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    emu.gamepad.release(TAKEOVER)
+
+
+def test_closing_during_a_takeover_brakes_whatever_the_sticks_say(rig):
+    emu, car = rig
+    car.start(0)
+    emu.gamepad.move(1, -0.75)       # 1.5 m/s forward
+    emu.gamepad.press(TAKEOVER)
+    deadline = time.monotonic() + 5
+    while emu.car.speed < 1.0:       # the operator drives
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    from hardware import vesc
+    sent = _logged_sends(car)
+    t = time.monotonic()
+    car.close()                      # the operator still holds the button and the stick
+    assert abs(emu.car.speed) < 0.06
+    # at most the one the watchdog was already sending when close() began
+    assert len([x for x, c in sent if c == vesc.SET_RPM and x > t]) <= 1
 
 
 def test_a_gamepad_that_disappears_stops_the_car(rig):
@@ -938,3 +990,273 @@ def test_the_calibration_offsets_and_the_odometry_sign_reach_the_wire(rig):
     assert rpm == {4614 + 50} and servo == {0.55}
     assert r[-1].steering == pytest.approx(0.0, abs=1e-9)
     assert r[-1].speed == pytest.approx(-1.0, abs=0.1)  # 1 m/s forward, read with the sign
+
+
+# --- the tick schedule, the pause checks, the counters, what connect passes on ---
+
+def test_next_deadline_takes_the_first_tick_that_leaves_the_request_lead():
+    from hardware.car import REQUEST_LEAD, next_deadline
+    # binary-exact times (lead 0.125 s, period 0.5 s), so the boundaries are exact
+    assert next_deadline(8.0, 8.0, 0.5, 0.125) == (8.5, False)
+    assert next_deadline(8.0, 8.375, 0.5, 0.125) == (8.5, False)   # exactly the lead: in time
+    assert next_deadline(8.0, 8.4375, 0.5, 0.125) == (9.0, True)   # too late to ask for 8.5
+    assert next_deadline(8.0, 8.875, 0.5, 0.125) == (9.0, True)    # exactly the lead before 9.0
+    assert next_deadline(8.0, 8.9375, 0.5, 0.125) == (9.5, True)   # ... and just past it
+    assert next_deadline(8.0, 9.75, 0.5, 0.125) == (10.0, True)
+    # the car's own lead and period: 3 ms before the 20 ms tick
+    assert next_deadline(1.0, 1.0169, 0.02) == (1.02, False)
+    tick, missed = next_deadline(1.0, 1.0175, 0.02)
+    assert missed and tick == pytest.approx(1.04) and REQUEST_LEAD == 0.003
+
+
+@pytest.mark.parametrize("rig", [{}, {"imu": False}], indirect=True)
+def test_each_step_asks_the_vesc_before_its_tick_and_waits_for_the_replies_past_it(rig,
+                                                                                  monkeypatch):
+    from hardware import car as car_module
+    from hardware import vesc
+    emu, car = rig
+    imu = car.cfg.imu
+    if not imu:
+        emu.vesc.ignore.add("GET_IMU_DATA")  # a VESC without an IMU never answers it
+    sleeps, waits = [], []
+    sleep_until, wait = car_module._sleep_until, car.vesc.wait
+
+    def logged_sleep(t):
+        sleeps.append(t)
+        sleep_until(t)
+
+    def logged_wait(ids, seq, timeout):
+        waits.append((tuple(ids), time.monotonic() + timeout))
+        return wait(ids, seq, timeout)
+
+    monkeypatch.setattr(car_module, "_sleep_until", logged_sleep)
+    car.vesc.wait = logged_wait
+    car.start(0)
+    asked = (vesc.GET_VALUES, vesc.GET_IMU_DATA) if imu else (vesc.GET_VALUES,)
+    assert [w[0] for w in waits] == [asked]  # the fresh reading of start
+    jitters = []
+    for i in range(10):
+        if i >= 5:
+            time.sleep(0.05)  # the learner is late: this step cannot make its next tick
+        before, sleeps[:], waits[:] = car.overruns, [], []
+        r = car.step(1.0, 0.0)
+        tick = car._tick
+        # ask 3 ms before the tick, then read at the tick; replies may come until 4 ms after it
+        assert sleeps == [tick - car_module.REQUEST_LEAD, tick]
+        (ids, until), = waits
+        assert ids == asked and until == pytest.approx(tick + car_module.REPLY_GRACE, abs=2e-3)
+        assert car.overruns - before == (i >= 5)  # one overrun per late step, none otherwise
+        jitters.append(r.stamp + car._t0 - tick)
+    info = car.info()
+    assert car.ticks == 10 and min(jitters) >= 0
+    assert info["loop_jitter_ms"] == pytest.approx(1e3 * np.mean(jitters))
+    assert info["loop_jitter_max_ms"] == pytest.approx(1e3 * max(jitters))
+    # a step that ends an episode asks once more before its fresh reading
+    waits[:] = []
+    emu.gamepad.release(DEADMAN)
+    deadline = time.monotonic() + 2
+    while not car._hold_reason:
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    t = time.monotonic()
+    assert car.step(1.0, 0.0).held
+    assert [w[0] for w in waits] == [asked, asked]
+    assert time.monotonic() - t < 0.4  # it did not wait for a reply that never comes
+
+
+def _stall(car, monkeypatch, where, seconds):
+    """Stop the step once at ``where`` for ``seconds`` (what SIGSTOP or swap would do there)."""
+    from hardware import vesc
+    once = [True]
+
+    def stop():
+        if once[0]:
+            once[0] = False
+            time.sleep(seconds)
+
+    if where == "before_write":  # after the command was computed, before it goes out
+        may_drive = car._may_drive
+        monkeypatch.setattr(car, "_may_drive", lambda: (stop(), may_drive())[1])
+    elif where == "in_write":
+        send = car.vesc.send
+
+        def slow_send(data):
+            send(data)
+            if any(p[0] == vesc.SET_RPM for p in vesc.FrameDecoder().feed(data)):
+                stop()
+        car.vesc.send = slow_send
+    elif where == "after_drive":  # between the write and the wait for the tick
+        drive = car._drive
+        monkeypatch.setattr(car, "_drive", lambda *a: (drive(*a), stop()))
+    elif where == "waiting":  # while waiting for the VESC's replies
+        wait = car.vesc.wait
+        car.vesc.wait = lambda *a: (stop(), wait(*a))[1]
+
+
+@pytest.mark.parametrize("where", ["before_write", "in_write", "after_drive", "waiting"])
+def test_a_pause_inside_a_step_brakes_and_ends_the_episode_with_its_length(rig, where,
+                                                                          monkeypatch):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    sent = _logged_sends(car)
+    for n in (1, 2):  # a second pause is counted too
+        _stall(car, monkeypatch, where, 0.6)  # limit: 25 periods, 0.5 s
+        r = car.step(1.0, 0.0)
+        gap = re.fullmatch(r"the control loop paused for (\d\.\d\d) s \(limit 0\.50 s; the "
+                           r"process was stopped or stalled\)", r.held)
+        assert gap and 0.55 <= float(gap.group(1)) < 1.5, r.held
+        assert car.pauses == n and car.info()["pauses"] == n
+        rpm = [t for t, c in sent if c == vesc.SET_RPM]
+        brakes = [t for t, c in sent if c == vesc.SET_CURRENT_BRAKE]
+        if where == "before_write":
+            assert not rpm  # the stale command never went out
+        else:  # it went out before the stop: a brake followed it
+            assert rpm and brakes and max(brakes) > max(rpm)
+        sent[:] = []
+        car.resume()
+    assert not car.step(1.0, 0.0).held  # and it drives on
+
+
+@pytest.mark.parametrize("rig", [{"max_crc_errors": 5}], indirect=True)
+def test_crc_failures_fault_at_the_limit_in_a_row_and_are_counted(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    emu.vesc.corrupt_next, emu.vesc.then_mute = 5, True  # 5 bad frames, then silence
+    err, _ = _drive_until_fault(car, 30)
+    # the 5th in a row faults (the silence would fault later, as no fresh values)
+    assert str(err) == f"5 VESC frames in a row failed their CRC on {car.cfg.port}"
+    assert car.info()["vesc_crc_errors"] == 5
+
+
+def test_lidar_checksum_errors_are_counted(rig):
+    emu, car = rig
+    car.start(0)
+    emu.ust.corrupt_next = 2  # two scans with a bad data-line checksum: dropped, counted
+    for _ in range(20):
+        car.step(1.0, 0.0)
+    assert car.info()["lidar_errors"] == car.lidar.errors == 2
+
+
+def test_a_broken_lidar_stream_brakes_ends_the_episode_and_the_next_starts_on_a_live_scan(rig):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    for _ in range(10):
+        car.step(1.0, 0.0)
+    sent = _logged_sends(car)
+    t = time.monotonic()
+    emu.ust.drop()  # the connection breaks; the sensor takes the client's reconnect
+    for n in range(1, 26):
+        r = car.step(1.0, 0.0)
+        if r.held:
+            break
+    assert r.held.startswith("the LiDAR stream broke (") and r.held.endswith("); reconnecting")
+    assert n <= 5, n  # the reader noticed within a few ticks
+    rpm_after = [x for x, c in sent if c == vesc.SET_RPM and x > t]
+    brakes = [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]
+    assert brakes and len(rpm_after) <= n - 1 and min(brakes) > max(rpm_after, default=t)
+    r = car.resume()
+    assert car.lidar.reconnections == 1 and 1e3 * car._scan_age < 50  # a live scan
+    for _ in range(5):
+        assert not car.step(1.0, 0.0).held
+
+
+def test_the_port_settings_reach_the_serial_port_and_the_watchdog_is_a_daemon():
+    emu = Emulators()
+    emu.gamepad.press(DEADMAN)
+    car = envs.real.make_real_car(config(emu, baud=230400, write_timeout=0.07), None)
+    try:
+        assert car.vesc.ser.baudrate == 230400
+        assert car.vesc.ser.write_timeout == 0.07 == car.vesc.write_timeout
+        # a daemon, so that a script ending without close() still reaches atexit (which
+        # closes the car); named for a reader of faulthandler or py-spy dumps
+        assert car._watchdog.daemon and car._watchdog.name == "car-watchdog"
+        assert car._watchdog.is_alive()
+    finally:
+        car.close()
+        emu.close()
+    assert not car._watchdog.is_alive()
+
+
+def test_a_vesc_that_does_not_answer_a_request_or_a_lidar_without_scans_is_a_clear_error():
+    emu = Emulators()
+    emu.gamepad.press(DEADMAN)
+    try:
+        port = emu.vesc.port
+        emu.vesc.ignore = {"GET_IMU_DATA"}  # firmware without an IMU
+        with pytest.raises(RealCarUnavailable) as e:
+            envs.real.make_real_car(config(emu, connect_timeout=0.3), None)
+        assert str(e.value) == (f"the VESC on {port} does not answer GET_IMU_DATA (firmware "
+                                f"6+ with an IMU; else --real-car.no-imu)")
+        car = envs.real.make_real_car(config(emu, connect_timeout=0.3, imu=False), None)
+        car.start(0)
+        for _ in range(10):  # --real-car.no-imu drives it
+            r = car.step(1.0, 0.0)
+        assert not r.held and r.speed > 0
+        car.close()
+        emu.vesc.ignore = {"GET_VALUES", "GET_IMU_DATA"}
+        with pytest.raises(RealCarUnavailable) as e:
+            envs.real.make_real_car(config(emu, connect_timeout=0.3), None)
+        assert str(e.value) == f"the VESC on {port} does not answer GET_VALUES"
+        emu.vesc.ignore = set()
+        emu.ust.stall = True
+        with pytest.raises(RealCarUnavailable) as e:
+            envs.real.make_real_car(config(emu, connect_timeout=0.3), None)
+        assert str(e.value) == (f"the LiDAR at 127.0.0.1:{emu.ust.port} accepted MD but sent "
+                                f"no scan within 0.3 s")
+    finally:
+        emu.close()
+
+
+def test_a_lidar_that_never_answers_fails_within_the_connect_timeout():
+    import socket
+    silent = socket.socket()  # takes the connection (the kernel's backlog), answers nothing
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(1)
+    emu = Emulators()
+    try:
+        cfg = config(emu, connect_timeout=0.3)
+        cfg.lidar_port = silent.getsockname()[1]
+        t = time.monotonic()
+        with pytest.raises(RealCarUnavailable, match=f"no UST-20LX LiDAR at 127.0.0.1:"
+                                                     f"{cfg.lidar_port}"):
+            envs.real.make_real_car(cfg, None)
+        assert time.monotonic() - t < 0.9  # the configured 0.3 s, not the client's default 1 s
+    finally:
+        silent.close()
+        emu.close()
+
+
+def test_the_lidar_host_is_the_configured_one():
+    emu = Emulators(lidar_host="127.0.0.2")  # not the loopback default
+    emu.gamepad.press(DEADMAN)
+    try:
+        cfg = config(emu)
+        cfg.lidar_host = "127.0.0.2"
+        car = envs.real.make_real_car(cfg, None)
+        assert car.start(0).scan.shape == (1081,)
+        car.close()
+    finally:
+        emu.close()
+
+
+def test_the_deadman_read_released_before_its_event_is_handled_still_drops_the_command(rig):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    car.step(1.0, 0.0)
+    car.gamepad.on_change = None  # the gamepad thread has not yet handled the release
+    sent = _logged_sends(car)
+    emu.gamepad.release(DEADMAN)
+    deadline = time.monotonic() + 2
+    while car.gamepad.button(DEADMAN):
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    r = car.step(1.0, 0.0)
+    assert r.held == f"the deadman (button {DEADMAN}) is not held"
+    assert not [x for x, c in sent if c == vesc.SET_RPM]
