@@ -239,7 +239,7 @@ class RealCar:
     def _drive(self, erpm: float, servo: float, steering: float) -> None:
         try:
             with self._cmd_lock:
-                if not self._may_drive():
+                if self._hold_reason or not self._may_drive():  # a hold came in meanwhile
                     return
                 gap = time.monotonic() - self._tick
                 if gap > self._pause_limit:  # stopped after the command was computed

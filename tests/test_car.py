@@ -1159,7 +1159,8 @@ def test_a_broken_lidar_stream_brakes_ends_the_episode_and_the_next_starts_on_a_
     assert n <= 5, n  # the reader noticed within a few ticks
     rpm_after = [x for x, c in sent if c == vesc.SET_RPM and x > t]
     brakes = [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]
-    assert brakes and len(rpm_after) <= n - 1 and min(brakes) > max(rpm_after, default=t)
+    # the steps before the reader noticed may have sent theirs; none went out after the brake
+    assert brakes and len(rpm_after) <= n and min(brakes) > max(rpm_after, default=t)
     r = car.resume()
     assert car.lidar.reconnections == 1 and 1e3 * car._scan_age < 50  # a live scan
     for _ in range(5):
