@@ -18,5 +18,6 @@ class Reading:
     scan: np.ndarray  # (1081,) ranges, m, beam i at (i - 540) * 0.25 deg; NaN = no return
     stamp: float      # s
     held: str = ""    # non-empty: the car layer stopped the car before this reading (a paused
-                      # process, the deadman released, a takeover): why. The episode ends
+                      # process, the deadman released, a takeover, a broken LiDAR stream):
+                      # why. The episode ends
                       # there, truncated, and the command of that step never reached the motor

@@ -1261,3 +1261,137 @@ def test_the_deadman_read_released_before_its_event_is_handled_still_drops_the_c
     r = car.step(1.0, 0.0)
     assert r.held == f"the deadman (button {DEADMAN}) is not held"
     assert not [x for x, c in sent if c == vesc.SET_RPM]
+
+
+class _Terminal:
+    """A stdout that shows only what was flushed (a pipe to tee or a log file: what an operator
+    sees at once)."""
+
+    def __init__(self):
+        self.pending, self.shown = "", ""
+
+    def write(self, s):
+        self.pending += s
+        return len(s)
+
+    def flush(self):
+        self.shown, self.pending = self.shown + self.pending, ""
+
+
+def test_the_operator_notes_are_flushed_at_once(monkeypatch):
+    out = _Terminal()
+    monkeypatch.setattr(sys, "stdout", out)
+    emu = Emulators()
+    try:
+        car = envs.real.make_real_car(config(emu, deadman=False), None)
+        car.close()
+        assert out.shown == ("note: --real-car.no-deadman: no deadman gamepad, the car drives "
+                             "whenever the script runs (a bench run, wheels off the ground)\n")
+        out.shown = ""
+        car = envs.real.make_real_car(config(emu), None)  # the deadman is not held yet
+        waiting = threading.Thread(target=car.start)
+        waiting.start()
+        deadline = time.monotonic() + 2
+        while not out.shown:
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        assert out.shown == (f"waiting for the deadman: hold button {DEADMAN} to drive (button "
+                             f"{TAKEOVER} drives by hand)\n")
+        emu.gamepad.press(DEADMAN)
+        waiting.join(timeout=2)
+        out.shown = ""
+        emu.gamepad.release(DEADMAN)
+        deadline = time.monotonic() + 2
+        while not car._hold_reason:
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        car.step(1.0, 0.0)
+        assert out.shown == f"car braked, episode ended: the deadman (button {DEADMAN}) was released\n"
+        car.close()
+    finally:
+        emu.close()
+
+
+def test_close_before_connect_and_after_it_leaves_nothing_behind():
+    import gc
+    import weakref
+    from hardware.car import RealCar
+    emu = Emulators()
+    emu.gamepad.press(DEADMAN)
+    try:
+        cfg = config(emu)
+        RealCar(cfg).close()  # never connected: nothing to stop, and no error
+        car = envs.real.make_real_car(cfg, None)
+        car.start(0)
+        car.step(1.0, 0.0)
+        ref = weakref.ref(car)
+        car.close()
+        del car
+        gc.collect()
+        # nothing holds a closed car (atexit let go of its close): a process that builds many
+        # envs, a sweep in one process, does not keep them all
+        assert ref() is None
+    finally:
+        emu.close()
+
+
+@pytest.mark.parametrize("rig", [{"imu": False}], indirect=True)
+def test_without_the_imu_the_car_asks_for_values_alone(rig):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    wire, send = [], car.vesc.send
+    car.vesc.send = lambda data: (wire.append(data), send(data))[1]
+    car.step(1.0, 0.0)
+    car.step(1.0, 0.0)
+    requests = [d for d in wire if vesc.FrameDecoder().feed(d)[0][0] == vesc.GET_VALUES]
+    assert requests == [vesc.get_values()] * 2  # the frame and nothing after it
+    assert car.info()["loop_jitter_ms"] >= 0 and car.ticks == 2
+
+
+def test_loop_statistics_after_one_tick(rig):
+    emu, car = rig
+    car.start(0)
+    r = car.step(1.0, 0.0)
+    jitter = r.stamp + car._t0 - car._tick
+    assert car.ticks == 1 and car.info()["loop_jitter_ms"] == pytest.approx(1e3 * jitter)
+
+
+@pytest.mark.parametrize("rig", [{"imu_frozen_ticks": 10}], indirect=True)
+def test_a_frozen_imu_counts_from_the_first_reading_of_the_episode(rig):
+    emu, car = rig
+    car.start(0)
+    for _ in range(5):
+        car.step(1.0, 0.0)
+    car.hold()
+    emu.vesc.freeze_imu = True  # dies while the learner updates: it repeats its last reply
+    car.resume()  # the episode's first reading: the first repeat (1)
+    steps = 0
+    with pytest.raises(SensorFault, match="identical IMU data for 10 readings"):
+        for steps in range(1, 30):
+            car.step(1.0, 0.0)
+    assert steps >= 9  # at most one more a reading: never before the 9th step
+
+
+def test_a_gamepad_lost_during_a_takeover_brakes_whatever_the_sticks_said(rig):
+    from hardware import vesc
+    emu, car = rig
+    car.start(0)
+    emu.gamepad.move(1, -0.75)       # 1.5 m/s forward
+    emu.gamepad.press(TAKEOVER)
+    deadline = time.monotonic() + 5
+    while emu.car.speed < 1.0:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    emu.gamepad.unplug()
+    deadline = time.monotonic() + 2
+    while car.gamepad.error is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    sent = _logged_sends(car)
+    t = time.monotonic()
+    time.sleep(0.2)
+    assert not [x for x, c in sent if c == vesc.SET_RPM and x > t]  # the sticks are gone
+    assert len([x for x, c in sent if c == vesc.SET_CURRENT_BRAKE]) >= 5
+    with pytest.raises(DeviceLost, match="gamepad"):
+        car.step(1.0, 0.0)
