@@ -96,7 +96,7 @@ TARGETS = {
     "car": ("hardware/car.py", ["tests/test_car.py", "-k", "not joystick_event_codec and not "
                                 "signals_and_an_unhandled and not frozen_process"], None),
     "config": ("envs/config.py", ["tests/test_config_strict.py", "tests/test_mdp.py", "-k",
-                                  "bad_settings or accepted or refused"], None),
+                                  "bad_settings or accepted or refused or overrides"], None),
     "sim": ("envs/sim.py", ["tests/test_sim.py"], None),
     # mppi.py in two targets of a few hundred mutants each: the planner's rules (the collision
     # indicator, the contact side, the cost terms of rollout_reward, solve's reset rules and
