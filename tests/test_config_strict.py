@@ -48,6 +48,8 @@ def test_field_overrides_parse_as_the_fields_types():
     assert parse_overrides(C, ["rate=2", "count=7", "on=no", "name=b"], "--x") == {
         "rate": 2.0, "count": 7, "on": False, "name": "b"}
     assert parse_overrides(C, ["on=TRUE"], "--x") == {"on": True}
+    assert parse_overrides(C, ["on=yes"], "--x") == {"on": True}
+    assert parse_overrides(C, ["name=a=b"], "--x") == {"name": "a=b"}  # split at the first =
     assert parse_overrides(C, ["on=1", " count =4"], "--x") == {"on": True, "count": 4}
     assert type(parse_overrides(C, ["rate=2"], "--x")["rate"]) is float
     assert parse_overrides(C, [], "--x") == {}
