@@ -47,9 +47,19 @@ def test_iqm_and_probability_of_improvement_by_hand():
 
 
 def test_bootstrap_is_reproducible_and_needs_no_mppi():
+    # 7 distinct seeds: two unseeded bootstraps of 300 resamples would differ (rliable draws
+    # from numpy's global RNG, whatever random_state it is given)
+    many = ([run("sac", s, x) for s, x in zip(range(1, 8), [3.0, 9.0, 1.0, 7.0, 4.0, 12.0, 6.0])]
+            + [run("mppi", s, x) for s, x in zip(range(1, 8), [5.0, 2.0, 8.0, 4.5, 6.5, 3.5, 9.5])])
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    a = plot.stats_table(many, "t", reps=300)
+    assert (np.random.get_state()[1] == before).all()  # the global RNG is left as it was
+    np.random.rand()  # whatever the global RNG's state, the same table
+    assert plot.stats_table(many, "t", reps=300) == a
+    assert plot.stats_table(many, "t", reps=300, seed=1) != a  # the seed is what fixes it
     runs = [run("sac", s, x) for s, x in zip(range(1, 5), [3.0, 9.0, 1.0, 7.0])]
-    a, b = plot.stats_table(runs, "t", reps=300), plot.stats_table(runs, "t", reps=300)
-    assert a == b
+    a = plot.stats_table(runs, "t", reps=300)
     assert rows(a)["sac"][4] == "-"  # no baseline in the sweep: no probability of improvement
     # 4 seeds: IQM trims one from each end, (3 + 7) / 2
     assert rows(a)["sac"][3].startswith("5.0 [")

@@ -151,10 +151,17 @@ def stats_table(runs: list[Run], title: str, reps: int = 10000, seed: int = 0) -
     scores = {m: np.array([[r.returns[-LAST:].mean()] for r in rs]) for m, rs in groups.items()}
 
     def boot(data, func):
-        with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
-            warnings.simplefilter("ignore", FutureWarning)
-            return rly.get_interval_estimates(data, func, reps=reps,
-                                              random_state=np.random.RandomState(seed))
+        # rliable 1.2's stratified bootstraps draw their indices from numpy's global RNG
+        # (np.random.choice) and never read random_state: seed that, and put it back after
+        state = np.random.get_state()
+        np.random.seed(seed)
+        try:
+            with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
+                warnings.simplefilter("ignore", FutureWarning)
+                return rly.get_interval_estimates(data, func, reps=reps,
+                                                  random_state=np.random.RandomState(seed))
+        finally:
+            np.random.set_state(state)
 
     iqm, iqm_ci = boot(scores, lambda x: np.array([metrics.aggregate_iqm(x)]))
     poi, poi_ci = {}, {}
