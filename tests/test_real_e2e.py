@@ -110,7 +110,10 @@ def test_losing_a_device_mid_run_stops_the_car_and_keeps_the_checkpoint(emu, tmp
     if loss != "unplug_vesc":  # the VESC is still there: it was braked at once
         brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
         print(f"{loss} at {moving:.2f} m/s: first brake after {1e3 * (brakes[0] - t):.0f} ms")
-        assert brakes[0] - t < 2 * 0.02  # on the broken connection, not on a stale scan
+        # on the broken connection, not on a stale scan: the newest scan was at most 25 ms old
+        # at the loss and goes stale at 100 ms, so a stale-scan brake comes 75 ms after it at
+        # the earliest (a bound of 2 periods failed once, at 55 ms, on a saturated machine)
+        assert brakes[0] - t < 0.075
         assert_stopped(emu)
 
 
