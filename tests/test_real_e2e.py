@@ -189,7 +189,8 @@ def test_sigterm_saves_and_stops_the_car_like_a_first_ctrl_c(emu, tmp_path):
 
 
 def wait_line(lines, start, proc, timeout=60):
-    """The next line that starts with ``start`` (the lines before it are skipped)."""
+    """The next line that starts with ``start`` (a string or a tuple of them; the lines before
+    it are skipped)."""
     deadline = time.monotonic() + timeout
     while True:
         line = lines.get(timeout=max(1.0, deadline - time.monotonic()))
@@ -207,11 +208,17 @@ def test_deadman_release_and_takeover_end_episodes_truncated_and_are_logged(emu,
     def during_an_episode(act, undo, reason):
         """mppi.py prints an episode's line after the reset that follows it: acting right after
         a line lands in the next episode, unless that one ends first (a quick collision on a
-        loaded machine), when the act lands in the reset-free reset; then try again."""
+        loaded machine), when the act lands in the reset-free reset, or has not begun yet (a
+        loaded machine again), when the next start just waits for the deadman; then try
+        again."""
         for _ in range(5):
             wait_line(lines, "episode ", proc)
             t = act()
-            assert reason in wait_line(lines, "car braked", proc)
+            line = wait_line(lines, ("car braked", "waiting for the deadman"), proc)
+            if line.startswith("waiting"):  # between episodes: nothing was driving to end
+                undo()
+                continue
+            assert reason in line, line
             wait_line(lines, "waiting for the deadman", proc)
             brakes = [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
             assert brakes and brakes[0] - t < 2 * 0.02  # at once, from the gamepad's thread
