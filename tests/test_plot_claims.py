@@ -118,6 +118,9 @@ def test_readme_blocks_are_rewritten_between_their_markers(tmp_path):
     assert plot.write_blocks(str(f), {"claims": "| new |\n", "x": "lost?", "y": "none"}) == 1
     assert f.read_text() == ("a\n<!-- plot:claims -->\n| new |\n<!-- /plot:claims -->\nb\n"
                              "<!-- plot:x -->\nkeep\n")  # an unclosed marker is left alone
+    assert plot.write_blocks(str(f), {"claims": "| again |\n"}, "(written at abc1234)") == 1
+    assert f.read_text().startswith("a\n<!-- plot:claims -->\n| again |\n\n(written at "
+                                    "abc1234)\n<!-- /plot:claims -->\nb\n")  # the stamp follows
 
 
 def test_a_missing_readme_is_one_line(tmp_path):

@@ -552,9 +552,10 @@ def plot_comparison(sweeps: dict[str, list[Run]], path: str) -> None:
     save(fig, path)
 
 
-def write_blocks(path: str, blocks: dict[str, str]) -> int:
+def write_blocks(path: str, blocks: dict[str, str], stamp: str = "") -> int:
     """Replace the text between '<!-- plot:NAME -->' and '<!-- /plot:NAME -->' in a file by
-    blocks[NAME] (so the README's numbers come from this tool, not from typing)."""
+    blocks[NAME] (so the README's numbers come from this tool, not from typing), each followed
+    by ``stamp`` (where and when they were written)."""
     text = open(path).read()
     n = 0
     for name, body in blocks.items():
@@ -562,7 +563,8 @@ def write_blocks(path: str, blocks: dict[str, str]) -> int:
         i, j = text.find(start), text.find(end)
         if i < 0 or j < i:
             continue
-        text = text[:i + len(start)] + "\n" + body.rstrip("\n") + "\n" + text[j:]
+        body = body.rstrip("\n") + (f"\n\n{stamp}" if stamp else "")
+        text = text[:i + len(start)] + "\n" + body + "\n" + text[j:]
         n += 1
     with open(path, "w") as f:
         f.write(text)
@@ -647,7 +649,17 @@ def main(argv=None) -> int:
             f.write(cl)
         blocks["claims"] = cl
     if a.readme:
-        n = write_blocks(a.readme, blocks)
+        import subprocess
+        import time
+        try:
+            commit = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"],
+                                    cwd=os.path.dirname(os.path.abspath(a.readme)),
+                                    capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            commit = ""
+        stamp = (f"(written by tools/plot.py at {commit or 'an unknown commit'} on "
+                 f"{time.strftime('%Y-%m-%d')} from {', '.join(a.sweeps)})")
+        n = write_blocks(a.readme, blocks, stamp)
         print(f"{a.readme}: {n} marked block(s) rewritten")
     print(f"wrote {len(os.listdir(a.out))} files to {a.out}")
     return 0
