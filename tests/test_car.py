@@ -712,15 +712,21 @@ def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
     emu.gamepad.release(TAKEOVER)
 
 
-def test_closing_during_a_takeover_brakes_whatever_the_sticks_say(rig):
-    emu, car = rig
+def _operator_drives(emu, car):
+    """Start the car and hand it to the sticks: takeover held, 1.5 m/s forward, until the car
+    goes faster than 1 m/s."""
     car.start(0)
-    emu.gamepad.move(1, -0.75)       # 1.5 m/s forward
+    emu.gamepad.move(1, -0.75)
     emu.gamepad.press(TAKEOVER)
     deadline = time.monotonic() + 5
-    while emu.car.speed < 1.0:       # the operator drives
+    while emu.car.speed < 1.0:
         assert time.monotonic() < deadline
         time.sleep(0.01)
+
+
+def test_closing_during_a_takeover_brakes_whatever_the_sticks_say(rig):
+    emu, car = rig
+    _operator_drives(emu, car)
     from hardware import vesc
     sent = _logged_sends(car)
     t = time.monotonic()
@@ -1376,13 +1382,7 @@ def test_a_frozen_imu_counts_from_the_first_reading_of_the_episode(rig):
 def test_a_gamepad_lost_during_a_takeover_brakes_whatever_the_sticks_said(rig):
     from hardware import vesc
     emu, car = rig
-    car.start(0)
-    emu.gamepad.move(1, -0.75)       # 1.5 m/s forward
-    emu.gamepad.press(TAKEOVER)
-    deadline = time.monotonic() + 5
-    while emu.car.speed < 1.0:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    _operator_drives(emu, car)
     emu.gamepad.unplug()
     deadline = time.monotonic() + 2
     while car.gamepad.error is None:
