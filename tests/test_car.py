@@ -59,6 +59,14 @@ def _logged_sends(car):
     return sent
 
 
+def _wait_for(ready, timeout: float = 2.0, poll: float = 0.001) -> None:
+    """Poll until ``ready()`` holds; fail the test after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        assert time.monotonic() < deadline
+        time.sleep(poll)
+
+
 def brakes_after(emu, t):
     return [e[0] for e in emu.vesc.commands({"SET_CURRENT_BRAKE"}) if e[0] > t]
 
@@ -510,10 +518,7 @@ def test_a_frozen_process_does_not_drive_on(where, tmp_path):
             proc.send_signal(signal.SIGSTOP)
         else:
             assert proc.stdout.readline().strip() == "stopping", proc.stderr.read()
-        deadline = time.monotonic() + 10
-        while _state(proc.pid) != "T":  # wait until it is really stopped
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+        _wait_for(lambda: _state(proc.pid) == "T", 10.0, poll=0.005)  # really stopped
         stopped_at = time.monotonic()
         moving = emu.car.speed
         time.sleep(1.5)  # past the firmware's 1 s timeout: the car coasted to a stop
@@ -632,10 +637,7 @@ def test_releasing_the_deadman_brakes_within_a_period_and_ends_the_episode(rig, 
             r = car.step(1.0, 0.0)
             assert not r.held
         t = emu.gamepad.release(DEADMAN)  # the learner is somewhere inside its next step
-        deadline = time.monotonic() + 2
-        while not [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t]:
-            assert time.monotonic() < deadline
-            time.sleep(0.001)
+        _wait_for(lambda: [x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t])
         latencies.append(min(x for x, c in sent if c == vesc.SET_CURRENT_BRAKE and x > t) - t)
         r = car.step(1.0, 0.0)  # the command of this step never goes out
         assert r.held == f"the deadman (button {DEADMAN}) was released"
@@ -663,10 +665,7 @@ def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
     emu.gamepad.move(1, -0.5)        # left stick half up: 1 m/s forward
     emu.gamepad.move(3, -0.5)        # right stick half left: 0.17 rad, left
     t = emu.gamepad.press(TAKEOVER)
-    deadline = time.monotonic() + 2
-    while car.info()["interventions"] == 0:  # the gamepad's thread has read the press
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    _wait_for(lambda: car.info()["interventions"] != 0)  # the gamepad's thread read the press
     r = car.step(3.0, 0.0)           # the learner's command is dropped
     assert r.held == f"takeover: the operator drives (button {TAKEOVER})"
     t1, steps1 = time.monotonic(), car.manual_steps
@@ -705,10 +704,7 @@ def test_the_takeover_button_hands_the_car_to_the_sticks(rig, sent):
     assert not [e for e in emu.vesc.commands({"SET_RPM"}) if e[0] > t]  # braked, not driven
     assert len(brakes_after(emu, t)) >= 5
     emu.gamepad.press(TAKEOVER)      # a second takeover is a second intervention
-    deadline = time.monotonic() + 2
-    while car.info()["interventions"] < 2:
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    _wait_for(lambda: car.info()["interventions"] >= 2)
     emu.gamepad.release(TAKEOVER)
 
 
@@ -718,10 +714,7 @@ def _operator_drives(emu, car):
     car.start(0)
     emu.gamepad.move(1, -0.75)
     emu.gamepad.press(TAKEOVER)
-    deadline = time.monotonic() + 5
-    while emu.car.speed < 1.0:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    _wait_for(lambda: emu.car.speed >= 1.0, 5.0, poll=0.01)
 
 
 def test_closing_during_a_takeover_brakes_whatever_the_sticks_say(rig):
@@ -1060,10 +1053,7 @@ def test_each_step_asks_the_vesc_before_its_tick_and_waits_for_the_replies_past_
     # a step that ends an episode asks once more before its fresh reading
     waits[:] = []
     emu.gamepad.release(DEADMAN)
-    deadline = time.monotonic() + 2
-    while not car._hold_reason:
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    _wait_for(lambda: car._hold_reason)
     t = time.monotonic()
     assert car.step(1.0, 0.0).held
     assert [w[0] for w in waits] == [asked, asked]
@@ -1260,10 +1250,7 @@ def test_the_deadman_read_released_before_its_event_is_handled_still_drops_the_c
     car.gamepad.on_change = None  # the gamepad thread has not yet handled the release
     sent = _logged_sends(car)
     emu.gamepad.release(DEADMAN)
-    deadline = time.monotonic() + 2
-    while car.gamepad.button(DEADMAN):
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    _wait_for(lambda: not car.gamepad.button(DEADMAN))
     r = car.step(1.0, 0.0)
     assert r.held == f"the deadman (button {DEADMAN}) is not held"
     assert not [x for x, c in sent if c == vesc.SET_RPM]
@@ -1297,22 +1284,17 @@ def test_the_operator_notes_are_flushed_at_once(monkeypatch):
         car = envs.real.make_real_car(config(emu), None)  # the deadman is not held yet
         waiting = threading.Thread(target=car.start)
         waiting.start()
-        deadline = time.monotonic() + 2
-        while not out.shown:
-            assert time.monotonic() < deadline
-            time.sleep(0.001)
+        _wait_for(lambda: out.shown)
         assert out.shown == (f"waiting for the deadman: hold button {DEADMAN} to drive (button "
                              f"{TAKEOVER} drives by hand)\n")
         emu.gamepad.press(DEADMAN)
         waiting.join(timeout=2)
         out.shown = ""
         emu.gamepad.release(DEADMAN)
-        deadline = time.monotonic() + 2
-        while not car._hold_reason:
-            assert time.monotonic() < deadline
-            time.sleep(0.001)
+        _wait_for(lambda: car._hold_reason)
         car.step(1.0, 0.0)
-        assert out.shown == f"car braked, episode ended: the deadman (button {DEADMAN}) was released\n"
+        assert out.shown == (f"car braked, episode ended: the deadman (button {DEADMAN}) was "
+                             f"released\n")
         car.close()
     finally:
         emu.close()
@@ -1384,10 +1366,7 @@ def test_a_gamepad_lost_during_a_takeover_brakes_whatever_the_sticks_said(rig):
     emu, car = rig
     _operator_drives(emu, car)
     emu.gamepad.unplug()
-    deadline = time.monotonic() + 2
-    while car.gamepad.error is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    _wait_for(lambda: car.gamepad.error is not None)
     sent = _logged_sends(car)
     t = time.monotonic()
     time.sleep(0.2)
