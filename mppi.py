@@ -687,6 +687,7 @@ def main() -> None:
         envs.log_ticks(env, f"runs/{run_name}", script="mppi")
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table())
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     global_step, collisions, start, episode, lost = 0, 0, time.time(), 0, None
     reset_driven = 0  # SPS counts episode steps (CleanRL's); driven_SPS adds the reset driving

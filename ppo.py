@@ -475,6 +475,7 @@ def evaluate(args: Args, device) -> None:
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table())
     centre, half = action_map(env)
     returns, collisions = [], 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
@@ -578,6 +579,7 @@ def main() -> None:
     writer = SummaryWriter(run_dir)
     if ckpt is None:
         writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table(), global_step)  # each part of a resumed run
 
     def checkpoint() -> None:
         if not args.save_model:

@@ -463,6 +463,7 @@ def main() -> None:
     writer = SummaryWriter(f"runs/{run_name}")
     if not args.resume:
         writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table(), global_step)  # each part of a resumed run
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     ckpt_path = f"runs/{run_name}/checkpoint.pt"
 
@@ -662,6 +663,7 @@ def evaluate(args: Args, env, actor: Actor, run_name: str, device) -> None:
     """The saved policy, deterministic (tanh of the Gaussian mean), no learning (Fig. 5)."""
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table())
     returns, collisions = [], 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
     lost = None

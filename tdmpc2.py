@@ -970,6 +970,7 @@ def evaluate(args: Args, device) -> None:
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table())
     centre, half = action_map(env)
     returns, collisions, misses = [], 0, 0
     os.makedirs(f"runs/{run_name}/paths", exist_ok=True)
@@ -1086,6 +1087,7 @@ def main() -> None:
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt is not None else None)
     if ckpt is None:
         writer.add_text("hyperparameters", envs.hparams_table(args))
+    writer.add_text("software", envs.software_table(), global_step)  # each part of a resumed run
     print(f"{run_name}: {sum(p.numel() for p in agent.model.parameters() if p.requires_grad):,} "
           f"learnable parameters, discount {args.discount:.3f}, {args.seed_steps} seed steps, "
           f"planning deadline {f'{args.plan_deadline_ms} ms' if args.plan_deadline_ms else 'none'}",

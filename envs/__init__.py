@@ -9,6 +9,11 @@ The simulator is also registered with gymnasium as ``ResetFreeRacing-v0``.
 from __future__ import annotations
 
 import dataclasses
+import os
+import platform
+import subprocess
+import sys
+import time
 
 import gymnasium as gym
 
@@ -23,7 +28,7 @@ REAL_ID = "ResetFreeRacingReal-v0"
 
 __all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
            "SimCar", "make", "base_policy", "log_ticks", "env_id", "hparams_table",
-           "output_line", "record_video"]
+           "software_table", "output_line", "record_video"]
 
 
 def env_id(real: bool = False) -> str:
@@ -102,6 +107,42 @@ def hparams_table(args) -> str:
 
     walk(args, "")
     return "|param|value|\n|-|-|\n" + "\n".join(rows)
+
+
+def software_table(repo: str | None = None) -> str:
+    """What is running a run, as a markdown table for TensorBoard beside its config: the code's
+    git commit (and whether tracked files differ from it), Python and the loaded numpy, torch
+    and gymnasium with their builds, the CPU, and the UTC start. The same config on another
+    torch or machine drives differently, and a resumed run may continue elsewhere, so the
+    scripts write it at the start of every part of a run (the step it starts at).
+    ``repo``: the checkout to ask (default: the one this package lies in)."""
+    repo = repo or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*cmd):
+        return subprocess.run(["git", "-C", repo, *cmd], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        if git("status", "--porcelain", "--untracked-files=no"):
+            commit += " + uncommitted changes"
+    except (OSError, subprocess.SubprocessError):  # no git, or not a checkout
+        commit = "unknown (not a git checkout)"
+    rows = [("commit", commit), ("python", platform.python_version())]
+    for name in ("numpy", "torch", "gymnasium"):  # what this process uses, not what is installed
+        mod = sys.modules.get(name)
+        rows.append((name, getattr(mod, "__version__", "?") if mod else "not loaded"))
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        rows.append(("torch threads", str(torch.get_num_threads())))
+    cpu = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
+    except OSError:
+        pass
+    rows += [("cpu", f"{cpu}, {os.cpu_count()} cores"),
+             ("started (UTC)", time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()))]
+    return "|software|version|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in rows)
 
 
 gym.register(id=SIM_ID, entry_point="envs:make", max_episode_steps=None)

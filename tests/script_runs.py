@@ -34,6 +34,25 @@ def scalars(run_dir, tag):
     return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
 
 
+def texts(run_dir, tag):
+    """(step, markdown) of one TensorBoard text, read with tensorboard's own reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    name = f"{tag}/text_summary"
+    return ([(e.step, e.tensor_proto.string_val[0].decode()) for e in acc.Tensors(name)]
+            if name in acc.Tags()["tensors"] else [])
+
+
+def software_steps(run_dir) -> list[int]:
+    """The steps of a run's "software" texts (one per part of a resumed run), each checked to
+    name this process's torch and a commit; and the config written once, at step 0."""
+    assert [step for step, _ in texts(run_dir, "hyperparameters")] == [0]
+    soft = texts(run_dir, "software")
+    assert all(f"|torch|{torch.__version__}|" in t and "|commit|" in t for _, t in soft)
+    return [step for step, _ in soft]
+
+
 def train(run, cwd, *args):
     """A finished training run: (its run folder, its stdout)."""
     import glob

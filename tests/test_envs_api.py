@@ -1,5 +1,6 @@
 """envs/__init__.py, the package's front door: what make() builds from a config, the base
 policy's settings, I(d)'s margin, the ids, and the strings every script prints or logs."""
+import os
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -129,3 +130,53 @@ def test_hparams_table_flattens_nested_configs_as_tyro_spells_them():
 
     assert envs.hparams_table(Args()) == \
         "|param|value|\n|-|-|\n|seed|1|\n|env.mu|0.25|\n|name|sac|"
+
+
+def _rows(table: str) -> dict:
+    lines = table.splitlines()
+    assert lines[:2] == ["|software|version|", "|-|-|"]
+    return dict(line.strip("|").split("|") for line in lines[2:])
+
+
+def test_software_table_names_the_commit_and_whether_the_tree_differs(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    repo = tmp_path / "repo"
+    repo.mkdir()
+
+    def git(*cmd):
+        return subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c",
+                               "user.email=t@t", *cmd], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    git("init", "-q")
+    (repo / "f.py").write_text("a = 1\n")
+    git("add", "f.py")
+    git("commit", "-q", "-m", "one")
+    head = git("rev-parse", "HEAD")
+    assert _rows(envs.software_table(str(repo)))["commit"] == head
+    (repo / "new.py").write_text("")  # untracked: the run's code is still the commit's
+    assert _rows(envs.software_table(str(repo)))["commit"] == head
+    (repo / "f.py").write_text("a = 2\n")
+    assert _rows(envs.software_table(str(repo)))["commit"] == head + " + uncommitted changes"
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    assert _rows(envs.software_table(str(plain)))["commit"] == "unknown (not a git checkout)"
+    rows = _rows(envs.software_table(str(plain)))
+    assert rows["numpy"] == np.__version__ and rows["gymnasium"] == gym.__version__
+    assert rows["python"] == ".".join(map(str, sys.version_info[:3]))
+    torch = sys.modules.get("torch")
+    assert rows["torch"] == (torch.__version__ if torch else "not loaded")
+    assert ("torch threads" in rows) == (torch is not None)
+    assert rows["cpu"].endswith(f", {os.cpu_count()} cores")
+    started = time.mktime(time.strptime(rows["started (UTC)"], "%Y-%m-%d %H:%M:%S"))
+    assert abs(started - time.mktime(time.gmtime())) < 60
+
+
+def test_software_table_of_this_checkout_is_its_head():
+    import subprocess
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(envs.__file__)))
+    head = subprocess.run(["git", "-C", repo, "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    assert _rows(envs.software_table())["commit"].split(" ")[0] == head

@@ -16,7 +16,7 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
+from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
 import envs  # noqa: E402
 import ppo  # noqa: E402
 
@@ -119,6 +119,7 @@ def test_resume_continues_counters_rollout_and_normalisers(tmp_path):
     assert re.search(r"^episode 2/3", p2.stdout, re.M)
     assert ck["episode"] == 3 and ck["global_step"] == sum(lens)
     assert ck["args"]["num_steps"] == 100000  # hyperparameters come from the checkpoint
+    assert software_steps(run_dir) == [0, first["global_step"]]  # each part's software
     assert [len(e["rewards"]) for e in ck["rollout"]] == lens
     for k in ("obs", "actions", "logprobs", "rewards"):
         assert torch.equal(ck["rollout"][0][k], first["rollout"][0][k])

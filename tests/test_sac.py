@@ -15,7 +15,7 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
+from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
 import envs  # noqa: E402
 import sac  # noqa: E402
 
@@ -172,6 +172,8 @@ def test_resume_continues_counters_and_buffer(tmp_path):
     assert ck["collisions"] >= first["collisions"]
     # the episode axis of TensorBoard goes on in the same folder
     assert [int(v) for _, v in scalars(run_dir, "charts/episode")] == [1, 2, 3, 4]
+    # what ran it, at the start of each part (the step that part starts at)
+    assert software_steps(run_dir) == [0, first["global_step"]]
     # nothing left to do: a clear error
     p3 = run(tmp_path, "--resume", path, "--total-episodes", "4")
     assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")

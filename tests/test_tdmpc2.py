@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, train  # noqa: E402,E501
+from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
 import tdmpc2  # noqa: E402
 
 torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
@@ -657,6 +657,7 @@ def test_resume_continues_counters_and_buffer(trained, tmp_path):
     assert torch.equal(ck["buffer"]["obs"][:n], first["buffer"]["obs"])
     # TensorBoard keeps the checkpointed episodes and adds the new one
     assert len(scalars(str(path.parent), "charts/episodic_return")) == 5
+    assert software_steps(str(path.parent)) == [0, first["global_step"]]  # each part's
     p2 = run(tmp_path, "--resume", str(path), "--total-episodes", "5")
     assert p2.returncode != 0 and p2.stderr.strip().startswith("error:")
     assert "raise --total-episodes" in p2.stderr

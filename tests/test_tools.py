@@ -112,6 +112,8 @@ def test_plot_from_real_runs(swept):
     (tb,) = [d for d in glob.glob(f"{out}/mppi__s1/runs/*") if not d.endswith("_eval")]
     acc = EventAccumulator(tb)
     acc.Reload()
+    # mppi.py records its config and what ran it, as the learners do
+    assert {"hyperparameters/text_summary", "software/text_summary"} <= set(acc.Tags()["tensors"])
     ret = np.mean([e.value for e in acc.Scalars("charts/episodic_return")][-20:])
     table = (figs / "sweep_sim_table.md").read_text()
     row = next(l for l in table.splitlines() if l.startswith("| mppi |"))
