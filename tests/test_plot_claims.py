@@ -45,6 +45,16 @@ def test_fig1_picks_the_episodes_that_start_after_15_and_30_minutes():
     assert plot.episodes_after(r, 31, 3).size == 0
 
 
+def test_path_ends_are_marked_by_how_the_episode_ended():
+    # episodes 2 and 4 drawn: 2 was 40 steps (a wall contact), 4 reached the 500-step limit; 7
+    # has no logged length (a run cut short): not counted as a contact
+    files = [f"/r/paths/episode_{e:04d}.npy" for e in (2, 4, 7)]
+    lengths = np.array([500, 40, 500, plot.EPISODE_STEPS, 499])
+    assert [plot.episode_number(f) for f in files] == [2, 4, 7]
+    assert plot.contacts_of(files, lengths) == [True, False, False]
+    assert plot.contacts_of(files[:1], np.array([500, 499])) == [True]
+
+
 def test_driving_table_by_hand():
     n = 25  # the first 5 episodes are outside the last 20 and must not count
     kw = lambda slow, flips, speed: dict(  # noqa: E731

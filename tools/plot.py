@@ -430,11 +430,30 @@ def path_files(folder: str) -> list[str]:
     return sorted(glob.glob(os.path.join(folder, "paths", "episode_*.npy")))
 
 
-def draw_paths(ax, files: list[str], color=None, label=None) -> None:
-    for i, f in enumerate(files):
+ENDS = "x = ended in a wall contact, o = reached the time limit"
+
+
+def episode_number(file: str) -> int:
+    """1-based episode of a paths/episode_NNNN.npy file."""
+    return int(os.path.basename(file)[8:12])
+
+
+def contacts_of(files: list[str], lengths) -> list[bool]:
+    """Per path file: whether its episode ended in a wall contact, i.e. before the time limit
+    (the sim ends an episode early for nothing else)."""
+    return [episode_number(f) - 1 < len(lengths) and lengths[episode_number(f) - 1] < EPISODE_STEPS
+            for f in files]
+
+
+def draw_paths(ax, files: list[str], contacts: list[bool], color=None, label=None) -> None:
+    """The paths, each end marked by how the episode ended (ENDS)."""
+    for i, (f, hit) in enumerate(zip(files, contacts)):
         p = np.load(f)
         ax.plot(p[:, 0], p[:, 1], lw=1, color=color, alpha=0.8, label=label if i == 0 else None)
-        ax.plot(p[-1, 0], p[-1, 1], "x", color=color or "r", ms=5)
+        if hit:
+            ax.plot(p[-1, 0], p[-1, 1], "x", color="r", ms=7, mew=2)
+        else:
+            ax.plot(p[-1, 0], p[-1, 1], "o", mfc="none", color="k", ms=5)
 
 
 def plot_paths(run: Run, title: str, path: str, radius: float, per_panel: int = 3) -> bool:
@@ -449,11 +468,11 @@ def plot_paths(run: Run, title: str, path: str, radius: float, per_panel: int = 
     fig, axes = plt.subplots(1, 3, figsize=(11, 4))
     for ax, (name, fs) in zip(axes, picks.items()):
         arena(ax, radius)
-        draw_paths(ax, fs)
-        eps = [int(os.path.basename(f)[8:12]) for f in fs]
+        draw_paths(ax, fs, contacts_of(fs, run.lengths))
+        eps = [episode_number(f) for f in fs]
         rets = [run.returns[e - 1] for e in eps if e - 1 < len(run.returns)]
         ax.set_title(f"{name}: episodes {eps[0]}-{eps[-1]}\nreturn {np.mean(rets):.0f}", fontsize=9)
-    fig.suptitle(f"{title}: {run.method}, seed {run.seed} (x = end of episode)")
+    fig.suptitle(f"{title}: {run.method}, seed {run.seed} ({ENDS})")
     save(fig, path)
     return True
 
@@ -490,11 +509,11 @@ def plot_paths_by_time(groups: dict[str, list[Run]], title: str, path: str, radi
                 ax.set_title(f"{m}, seed {r.seed}: {mark} min not reached\n(its last "
                              f"episode starts after {t_min[-1]:.1f} min)", fontsize=9)
                 continue
-            draw_paths(ax, files)
+            draw_paths(ax, files, contacts_of(files, r.lengths))
             ax.set_title(f"{m}, seed {r.seed}: after {mark} min\nepisodes {eps[0] + 1}-"
                          f"{eps[len(files) - 1] + 1}, return {r.returns[eps].mean():.0f}",
                          fontsize=9)
-    fig.suptitle(f"{title}: driving paths by driving time (x = end of episode)")
+    fig.suptitle(f"{title}: driving paths by driving time ({ENDS})")
     save(fig, path)
     return True
 
@@ -510,21 +529,21 @@ def plot_eval(run: Run, mppi: Run | None, title: str, path: str, radius: float,
     ev_s = scalars(ev)
     rets = [e.value for e in ev_s.get("eval/episodic_return", [])]
     lens = [e.value for e in ev_s.get("eval/episodic_length", [])]
-    # an episode shorter than the time limit ended in a wall contact (the sim has no other
-    # early end)
-    contacts = sum(v < EPISODE_STEPS for v in lens)
-    panels = [(f"{run.method} (trained, deterministic)", files[:n], rets, contacts)]
+    # the figures of the episodes drawn: the first n of the evaluation, the last n of MPPI's run
+    panels = [(f"{run.method}, seed {run.seed} (trained, deterministic)", files[:n], rets, lens)]
     if mppi is not None:
-        last = mppi.lengths[-n:] if len(mppi.lengths) else np.zeros(0)
-        panels.append(("MPPI baseline", path_files(mppi.folder)[-n:], list(mppi.returns[-n:]),
-                       int((last < EPISODE_STEPS).sum())))
+        panels.append((f"MPPI baseline, seed {mppi.seed}", path_files(mppi.folder)[-n:], list(mppi.returns),
+                       list(mppi.lengths)))
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2), squeeze=False)
-    for ax, (name, fs, r, hits) in zip(axes[0], panels):
+    for ax, (name, fs, r, lengths) in zip(axes[0], panels):
         arena(ax, radius)
-        draw_paths(ax, fs)
-        ax.set_title(f"{name}\nmean return {np.mean(r):.0f} over {len(r)} episodes, "
-                     f"{hits} wall contacts", fontsize=9)
-    fig.suptitle(f"{title}: inference, {len(files[:n])} episodes each")
+        hits = contacts_of(fs, lengths)
+        draw_paths(ax, fs, hits)
+        eps = [episode_number(f) - 1 for f in fs if episode_number(f) - 1 < len(r)]
+        ax.set_title(f"{name}\nepisodes {eps[0] + 1}-{eps[-1] + 1}: mean return "
+                     f"{np.mean([r[i] for i in eps]):.0f}\n{sum(hits)} of {len(fs)} ended in "
+                     f"a wall contact" if eps else name, fontsize=9)
+    fig.suptitle(f"{title}: inference ({ENDS})")
     save(fig, path)
     return True
 
