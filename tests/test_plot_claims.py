@@ -112,8 +112,17 @@ def test_real_world_claims_from_the_gap_sweep():
                 lengths=np.full(200, 100.0))
     gap = [curve(r.method, r.seed, r.returns, **slow) if r.method == "sac" else r for r in gap]
     v = verdicts(plot.claims_table(plain, gap, reps=200))
-    # SAC beats MPPI in this gap sweep and there is no TD-MPC2: "only TD-MPC2" is not measured
+    # SAC beats MPPI in this gap sweep and there is no TD-MPC2: "only TD-MPC2" is not measured,
+    # and its figures say that the others cap it at partly
     assert v["real world: only TD-MPC2 beats MPPI"] == "not measured"
+    md = plot.claims_table(plain, gap, reps=200)
+    figs = next(l for l in md.splitlines() if "only TD-MPC2" in l).split("|")[4]
+    assert figs.startswith(" no gap runs of tdmpc2; the others: sac: P = 1.00")
+    assert figs.rstrip().endswith("(at best partly: sac, sac-residual already beat MPPI)")
+    gap_low = [r for r in gap if r.method in ("mppi", "ppo")]  # none beats MPPI: no cap
+    md = plot.claims_table(plain, gap_low, reps=200)
+    figs = next(l for l in md.splitlines() if "only TD-MPC2" in l).split("|")[4]
+    assert "at best" not in figs and "ppo: P = 0.00" in figs
     assert v["real world: SAC becomes conservative, barely moving or oscillating"] == "reproduced"
     # SAC (Residual) at 1200 beats SAC, PPO (Residual) ties PPO: one of the two pairs helps
     assert v["real world: residual learning helps little"] == "partly (ppo, sac only)"

@@ -342,7 +342,13 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
                    "in the gap setting TD-MPC2 beats MPPI and no other learner does")
     gl = [m for m in gg if m != "mppi"]
     if miss := missing(gg, "tdmpc2", "mppi"):
-        row(claim, rule, "not measured", f"no gap runs of {', '.join(miss)}")
+        figs = f"no gap runs of {', '.join(miss)}"
+        if "mppi" in gg and gl:  # what is decided already: another learner beating MPPI
+            res = {m: beats(gg[m], gg["mppi"], reps) for m in gl}  # caps the verdict at partly
+            won = [m for m, (b, _) in res.items() if b > 0]
+            figs += "; the others: " + "; ".join(f"{m}: {f}" for m, (_, f) in res.items()) + (
+                f" (at best partly: {', '.join(won)} already beat MPPI)" if won else "")
+        row(claim, rule, "not measured", figs)
     else:
         res = {m: beats(gg[m], gg["mppi"], reps) for m in gl}
         ok = 2 if res["tdmpc2"][0] > 0 and all(res[m][0] <= 0 for m in gl if m != "tdmpc2") \
