@@ -10,7 +10,8 @@ NAME_table.md (mean return over the last 20 episodes) and NAME_stats.md (per met
 interquartile mean of the seeds' last-20 returns with a stratified-bootstrap 95% confidence
 interval, and the probability of improvement over the MPPI baseline with its interval, both by
 rliable, the statistics library of Agarwal et al., 2021, made for few-seed RL results); with
-two or more sweeps also gap_comparison.png (last-20 return per method, side by side).
+two or more sweeps also NAME1_vs_NAME2[_vs_...]_comparison.png (last-20 return per method, side
+by side).
 """
 from __future__ import annotations
 
@@ -663,7 +664,7 @@ def main(argv=None) -> int:
                               a.wall_radius)
                     break
     if len(loaded) > 1:
-        plot_comparison(loaded, os.path.join(a.out, "gap_comparison.png"))
+        plot_comparison(loaded, os.path.join(a.out, "_vs_".join(loaded) + "_comparison.png"))
     if a.claims:
         sweeps = list(loaded.values())
         cl = (f"Claims decided from {' and '.join(loaded)} (the rules: tools/plot.py, "
