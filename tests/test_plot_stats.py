@@ -58,6 +58,14 @@ def test_bootstrap_is_reproducible_and_needs_no_mppi():
     np.random.rand()  # whatever the global RNG's state, the same table
     assert plot.stats_table(many, "t", reps=300) == a
     assert plot.stats_table(many, "t", reps=300, seed=1) != a  # the seed is what fixes it
+    # the claim table's P(X > Y) likewise (it drew from the global RNG until 2026-12-17)
+    sac, mppi = [r for r in many if r.method == "sac"], [r for r in many if r.method == "mppi"]
+    np.random.seed(123)
+    p = plot.poi(sac, mppi, reps=300)
+    assert (np.random.get_state()[1] == before).all()
+    np.random.rand()
+    assert plot.poi(sac, mppi, reps=300) == p
+    assert plot.poi(sac, mppi, reps=300, seed=1) != p
     runs = [run("sac", s, x) for s, x in zip(range(1, 5), [3.0, 9.0, 1.0, 7.0])]
     a = plot.stats_table(runs, "t", reps=300)
     assert rows(a)["sac"][4] == "-"  # no baseline in the sweep: no probability of improvement

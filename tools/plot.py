@@ -140,6 +140,22 @@ def table(runs: list[Run], title: str) -> str:
     return "\n".join(rows) + "\n"
 
 
+def boot(data: dict, func, reps: int, seed: int):
+    """rliable's stratified-bootstrap point estimates and 95% CIs, the same for the same seed.
+    rliable 1.2 draws its resamples from numpy's global RNG (np.random.choice) and never reads
+    random_state: seed that, and put it back after."""
+    from rliable import library as rly
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
+            warnings.simplefilter("ignore", FutureWarning)
+            return rly.get_interval_estimates(data, func, reps=reps,
+                                              random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(state)
+
+
 def stats_table(runs: list[Run], title: str, reps: int = 10000, seed: int = 0) -> str:
     """Per method: every seed's mean return over its last LAST episodes, their interquartile
     mean (IQM) with a stratified-bootstrap 95% CI, and the probability of improvement over the
@@ -151,26 +167,13 @@ def stats_table(runs: list[Run], title: str, reps: int = 10000, seed: int = 0) -
     groups = by_method(runs)
     scores = {m: np.array([[r.returns[-LAST:].mean()] for r in rs]) for m, rs in groups.items()}
 
-    def boot(data, func):
-        # rliable 1.2's stratified bootstraps draw their indices from numpy's global RNG
-        # (np.random.choice) and never read random_state: seed that, and put it back after
-        state = np.random.get_state()
-        np.random.seed(seed)
-        try:
-            with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
-                warnings.simplefilter("ignore", FutureWarning)
-                return rly.get_interval_estimates(data, func, reps=reps,
-                                                  random_state=np.random.RandomState(seed))
-        finally:
-            np.random.set_state(state)
-
-    iqm, iqm_ci = boot(scores, lambda x: np.array([metrics.aggregate_iqm(x)]))
+    iqm, iqm_ci = boot(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
     poi, poi_ci = {}, {}
     if "mppi" in scores:
         pairs = {m: [x, scores["mppi"]] for m, x in scores.items() if m != "mppi"}
         if pairs:
             poi, poi_ci = boot(pairs, lambda x, y: np.array(
-                [metrics.probability_of_improvement(x, y)]))
+                [metrics.probability_of_improvement(x, y)]), reps, seed)
     rows = [f"### {title}: interquartile mean and probability of improvement over MPPI", "",
             f"Per seed: the mean return of its last {LAST} episodes. 95% CIs: stratified "
             f"bootstrap over seeds ({reps} resamples, rliable).", "",
@@ -227,15 +230,11 @@ FLIPS_PER_100 = 5.0          # "oscillating": 5 or more speed-command sign chang
 
 def poi(x: list[Run], y: list[Run], reps: int = 2000, seed: int = 0):
     """rliable's P(X > Y) over the runs' last-20 returns and its 95% CI."""
-    from rliable import library as rly
     from rliable import metrics
     a = np.array([[r.returns[-LAST:].mean()] for r in x])
     b = np.array([[r.returns[-LAST:].mean()] for r in y])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        p, ci = rly.get_interval_estimates(
-            {"x": [a, b]}, lambda u, v: np.array([metrics.probability_of_improvement(u, v)]),
-            reps=reps, random_state=np.random.RandomState(seed))
+    p, ci = boot({"x": [a, b]}, lambda u, v: np.array([metrics.probability_of_improvement(u, v)]),
+                 reps, seed)
     return float(p["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
 
 
@@ -342,16 +341,15 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
     claim, rule = ("real world: only TD-MPC2 beats MPPI",
                    "in the gap setting TD-MPC2 beats MPPI and no other learner does")
     gl = [m for m in gg if m != "mppi"]
+    res = {m: beats(gg[m], gg["mppi"], reps) for m in gl} if "mppi" in gg else {}
     if miss := missing(gg, "tdmpc2", "mppi"):
         figs = f"no gap runs of {', '.join(miss)}"
-        if "mppi" in gg and gl:  # what is decided already: another learner beating MPPI
-            res = {m: beats(gg[m], gg["mppi"], reps) for m in gl}  # caps the verdict at partly
+        if res:  # what is decided already: another learner beating MPPI caps it at partly
             won = [m for m, (b, _) in res.items() if b > 0]
             figs += "; the others: " + "; ".join(f"{m}: {f}" for m, (_, f) in res.items()) + (
                 f" (at best partly: {', '.join(won)} already beat MPPI)" if won else "")
         row(claim, rule, "not measured", figs)
     else:
-        res = {m: beats(gg[m], gg["mppi"], reps) for m in gl}
         ok = 2 if res["tdmpc2"][0] > 0 and all(res[m][0] <= 0 for m in gl if m != "tdmpc2") \
             else 1 if res["tdmpc2"][0] > 0 else 0
         row(claim, rule, verdicts[ok], "; ".join(f"{m}: {f}" for m, (_, f) in res.items()))
@@ -448,8 +446,8 @@ def episode_number(file: str) -> int:
 def contacts_of(files: list[str], lengths) -> list[bool]:
     """Per path file: whether its episode ended in a wall contact, i.e. before the time limit
     (the sim ends an episode early for nothing else)."""
-    return [episode_number(f) - 1 < len(lengths) and lengths[episode_number(f) - 1] < EPISODE_STEPS
-            for f in files]
+    index = [episode_number(f) - 1 for f in files]
+    return [i < len(lengths) and lengths[i] < EPISODE_STEPS for i in index]
 
 
 def draw_paths(ax, files: list[str], contacts: list[bool], color=None, label=None) -> None:
