@@ -28,7 +28,7 @@ REAL_ID = "ResetFreeRacingReal-v0"
 
 __all__ = ["EnvConfig", "RealCarConfig", "RealCarUnavailable", "Reading", "ResetFreeEnv",
            "SimCar", "make", "base_policy", "log_ticks", "env_id", "hparams_table",
-           "software_table", "output_line", "record_video"]
+           "git_commit", "software_table", "output_line", "record_video"]
 
 
 def env_id(real: bool = False) -> str:
@@ -109,6 +109,21 @@ def hparams_table(args) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(rows)
 
 
+def git_commit(repo: str | None = None) -> tuple[str, bool] | None:
+    """HEAD's full hash of the checkout at ``repo`` (default: the one this package lies in) and
+    whether tracked files differ from it (untracked ones do not count); None without git or
+    outside a checkout."""
+    repo = repo or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*cmd):
+        return subprocess.run(["git", "-C", repo, *cmd], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+    try:
+        return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
 def software_table(repo: str | None = None) -> str:
     """What is running a run, as a markdown table for TensorBoard beside its config: the code's
     git commit (and whether tracked files differ from it), Python and the loaded numpy, torch
@@ -116,17 +131,9 @@ def software_table(repo: str | None = None) -> str:
     torch or machine drives differently, and a resumed run may continue elsewhere, so the
     scripts write it at the start of every part of a run (the step it starts at).
     ``repo``: the checkout to ask (default: the one this package lies in)."""
-    repo = repo or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-    def git(*cmd):
-        return subprocess.run(["git", "-C", repo, *cmd], capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-    try:
-        commit = git("rev-parse", "HEAD")
-        if git("status", "--porcelain", "--untracked-files=no"):
-            commit += " + uncommitted changes"
-    except (OSError, subprocess.SubprocessError):  # no git, or not a checkout
-        commit = "unknown (not a git checkout)"
+    head = git_commit(repo)
+    commit = ("unknown (not a git checkout)" if head is None
+              else head[0] + (" + uncommitted changes" if head[1] else ""))
     rows = [("commit", commit), ("python", platform.python_version())]
     for name in ("numpy", "torch", "gymnasium"):  # what this process uses, not what is installed
         mod = sys.modules.get(name)

@@ -160,9 +160,11 @@ def test_software_table_names_the_commit_and_whether_the_tree_differs(tmp_path):
     assert _rows(envs.software_table(str(repo)))["commit"] == head
     (repo / "f.py").write_text("a = 2\n")
     assert _rows(envs.software_table(str(repo)))["commit"] == head + " + uncommitted changes"
+    assert envs.git_commit(str(repo)) == (head, True)  # what tools/plot.py stamps as -dirty
     plain = tmp_path / "plain"
     plain.mkdir()
     assert _rows(envs.software_table(str(plain)))["commit"] == "unknown (not a git checkout)"
+    assert envs.git_commit(str(plain)) is None
     rows = _rows(envs.software_table(str(plain)))
     assert rows["numpy"] == np.__version__ and rows["gymnasium"] == gym.__version__
     assert rows["python"] == ".".join(map(str, sys.version_info[:3]))

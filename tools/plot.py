@@ -614,10 +614,10 @@ def main(argv=None) -> int:
                         "'<!-- /plot:NAME -->' markers (NAME: stats_SWEEP, driving_SWEEP, "
                         "claims); markers it lacks are left alone")
     a = p.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import envs
     if a.wall_radius is None:
-        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        from envs.config import EnvConfig
-        a.wall_radius = EnvConfig().wall_radius
+        a.wall_radius = envs.EnvConfig().wall_radius
     if a.bootstrap_reps < 1 or a.smooth < 1:
         sys.exit("error: --bootstrap-reps and --smooth must be >= 1")
     if a.readme and not os.path.isfile(a.readme):
@@ -673,14 +673,9 @@ def main(argv=None) -> int:
             f.write(cl)
         blocks["claims"] = cl
     if a.readme:
-        import subprocess
         import time
-        try:
-            commit = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"],
-                                    cwd=os.path.dirname(os.path.abspath(a.readme)),
-                                    capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            commit = ""
+        head = envs.git_commit(os.path.dirname(os.path.abspath(a.readme)))
+        commit = f"{head[0][:7]}{'-dirty' if head[1] else ''}" if head else ""
         stamp = (f"(written by tools/plot.py at {commit or 'an unknown commit'} on "
                  f"{time.strftime('%Y-%m-%d')} from {', '.join(a.sweeps)})")
         n = write_blocks(a.readme, blocks, stamp)
