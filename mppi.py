@@ -8,8 +8,9 @@ What it gets is what the real car has: the LiDAR scan, the wheel speed and the s
 No localisation: the cost map is built from the current scan in the car's (LiDAR) frame and the
 predicted states live in that frame too.
 
-Pieces, top to bottom: the LiDAR geometry, the collision indicator, the cost map, the kinematic
-bicycle model, the sampler and update, and the baseline script. numpy only.
+Pieces, top to bottom: the LiDAR geometry, the collision indicator, the compiled loops (numba)
+that the cost map, the kinematic bicycle model and the sampler run on, the cost map, the model,
+the sampler and update, and the baseline script.
 
 The paper's: the kinematic bicycle model, T = 10 steps of 10 ms, the reward of Eq. (2), the
 update of Eq. (4) at temperature 0.001 (base / reset) or 0.1 (baseline). Added, each a field of
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 # Hokuyo UST-20LX: 1081 steps over 270 deg, front step 540, 0.25 deg per step, min range 20 mm
@@ -205,6 +207,214 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
     return capsule_returns(scan, margin, length, width, lidar_x).size > 0
 
 
+# ---------------------------------------------------------------------------------------------
+# Compiled loops (numba): the cost map's per-cell passes, the sampler's arithmetic, the kinematic
+# model's recursions and the reward per sample. In numpy a solve was some 150 small calls whose
+# fixed cost, not the arithmetic, set its time (1.2-1.3 ms near a wall against the 1 ms
+# target; 0.8 ms now, README Benchmarks). Each loop does exactly the float32 (float64 in the
+# cost map) operations the vectorised numpy code did, in its order (numba without fastmath
+# contracts no multiply-add), so every plan is bit for bit the numpy planner's, which the
+# calibration and the study ran (tests/test_mppi_compiled.py). The FFT, sin, cos and log stay
+# numpy's (its SIMD sin is several times faster than a scalar libm call). Compiled on first use
+# (about 3 s) and cached beside the source (cache=True), so later processes load it in 0.1 s.
+# ---------------------------------------------------------------------------------------------
+_jit = numba.njit(cache=True, nogil=True)
+F32 = np.float32
+
+
+@_jit
+def _actuators(cmd, speed, steering, gains, dv_max, dd_max, v, delta):
+    """The car's low-level controller per step, into v and delta (T, K): speed follows the
+    command with the F1TENTH gains (gains: accelerate, brake, reverse, brake while reversing),
+    at most dv_max per step; steering slews toward the command at most dd_max per step."""
+    T, _, K = cmd.shape
+    for t in range(T):
+        for k in range(K):
+            v0 = v[t - 1, k] if t > 0 else F32(speed)
+            d0 = delta[t - 1, k] if t > 0 else F32(steering)
+            e = cmd[t, 0, k] - v0
+            if v0 <= 0:
+                g = gains[3] if e <= 0 else gains[2]
+            else:
+                g = gains[1] if e <= 0 else gains[0]
+            e = e * g
+            e = dv_max if e > dv_max else e
+            e = -dv_max if e < -dv_max else e
+            v[t, k] = e + v0
+            e = cmd[t, 1, k] - d0
+            e = dd_max if e > dd_max else e
+            e = -dd_max if e < -dd_max else e
+            delta[t, k] = e + d0
+
+
+@_jit
+def _yaw(v, tan_delta, dt_over_l, lat_dt, yaw):
+    """Yaw after each step, the running sum of v tan(delta) dt / L; with lat_dt > 0 each step's
+    change is at most lat_dt / max(|v|, 0.1) (the friction limit of reset mode)."""
+    T, K = v.shape
+    for t in range(T):
+        for k in range(K):
+            turn = (v[t, k] * tan_delta[t, k]) * dt_over_l
+            if lat_dt > 0:
+                a = abs(v[t, k])
+                a = F32(0.1) if a < F32(0.1) else a
+                limit = lat_dt / a
+                turn = limit if turn > limit else turn
+                turn = -limit if turn < -limit else turn
+            yaw[t, k] = turn if t == 0 else yaw[t - 1, k] + turn
+
+
+@_jit
+def _positions(v, tan_delta, cos_yaw, sin_yaw, lr_over_l, dt, lidar_x, x, y, cos_h, sin_h):
+    """The CG after each step in the LiDAR frame. A step moves along the heading: the yaw
+    before it plus the slip angle beta, tan(beta) = lr / L tan(delta), by the angle sum."""
+    T, K = v.shape
+    for t in range(T):
+        for k in range(K):
+            tb = tan_delta[t, k] * lr_over_l
+            cb = np.sqrt(tb * tb + F32(1.0))
+            sb = tb / cb
+            cb = F32(1.0) / cb
+            if t == 0:  # yaw 0 before the first step
+                ch, sh = cb, sb
+            else:
+                ch = cos_yaw[t - 1, k] * cb - sin_yaw[t - 1, k] * sb
+                sh = sin_yaw[t - 1, k] * cb + cos_yaw[t - 1, k] * sb
+            cos_h[t, k], sin_h[t, k] = ch, sh
+            dx, dy = (ch * v[t, k]) * dt, (sh * v[t, k]) * dt
+            x[t, k] = dx if t == 0 else x[t - 1, k] + dx
+            y[t, k] = dy if t == 0 else y[t - 1, k] + dy
+    for t in range(T):  # the sums ran at the CG; the map is in the LiDAR frame
+        for k in range(K):
+            x[t, k] -= lidar_x
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _footprint_level(level, n, scale, shift, offsets, x, y, cos, sin):
+    """Highest cost level under the capsule's circles of one pose (CostMap.footprint)."""
+    cx, cy = x * scale + shift, y * scale + shift  # the centre in cell units
+    top = F32(n - 0.5)
+    best = F32(-np.inf)
+    for j in range(offsets.shape[0]):
+        gx, gy = offsets[j] * cos + cx, offsets[j] * sin + cy
+        gx = min(max(gx, F32(0.0)), top)  # beyond the map: the nearest border cell
+        gy = min(max(gy, F32(0.0)), top)
+        q = level[int(gx) * n + int(gy)]  # int() floors: every entry is >= 0
+        best = q if q > best else best
+    return best
+
+
+@_jit
+def _footprints(level, n, scale, shift, offsets, x, y, cos, sin, out):
+    for i in range(x.shape[0]):
+        out[i] = _footprint_level(level, n, scale, shift, offsets, x[i], y[i], cos[i], sin[i])
+
+
+@_jit
+def _rewards(x, y, v, cos_yaw, sin_yaw, cos_h, sin_h, level, n, scale, shift, offsets,
+             w_v, w_c, w_stuck, w_clear, w_terminal, lookahead, face, hit, out):
+    """Predicted reward of each sample (see MPPI.rollout_reward), summed in float64 into out;
+    hit (T, K) gets the collision state of every step after the crash rule. Returns whether
+    every sample's final pose carried on to its reach is blocked (for reset_face)."""
+    T, K = v.shape
+    blocked = True
+    for k in range(K):
+        total, clear, crashed = 0.0, False, False
+        for t in range(T):
+            lv = _footprint_level(level, n, scale, shift, offsets, x[t, k], y[t, k],
+                                  cos_yaw[t, k], sin_yaw[t, k])
+            h = lv >= 1.0
+            if t == 0:
+                clear = not h
+            else:  # once clear, a new hit is a crash that lasts for the rest of the horizon
+                if crashed or (h and clear):
+                    crashed = h = True
+                clear = clear or not h
+            hit[t, k] = h
+            if h:  # in collision: -(w_c |v| + w_stuck), at the full clearance level
+                r = abs(v[t, k]) * -w_c - w_stuck
+                lv = F32(1.0)
+            else:
+                r = v[t, k] * w_v
+            r = r - lv * w_clear
+            if t == T - 1:  # the terminal cost, on the footprint carried on straight
+                reach = v[t, k] * lookahead
+                reach = face if face > 0 and face > reach else reach
+                term = _footprint_level(level, n, scale, shift, offsets,
+                                        x[t, k] + reach * cos_h[t, k],
+                                        y[t, k] + reach * sin_h[t, k],
+                                        cos_yaw[t, k], sin_yaw[t, k])
+                term = F32(1.0) if h else term
+                blocked = blocked and term >= 1.0
+                r = r - w_terminal * term
+            total += r
+        out[k] = total
+    return blocked
+
+
+@_jit
+def _occupancy(scan, cos, sin, origin, inv_res, lo, hi, occ, ranges):
+    """The cost map's occupancy grid (1 in each cell with a return inside the extent) and each
+    beam's range for the unknown-space rule, a beam without a return (see scan_points) 1 km
+    long. Returns whether any return lies inside the extent."""
+    n = occ.shape[1]
+    flat = occ.reshape(-1)
+    flat[:] = 0.0
+    any_inside = False
+    for b in range(scan.shape[0]):
+        r = scan[b]
+        r = r if np.isfinite(r) and r >= LIDAR_MIN_RANGE else 1e3  # far beyond the map
+        ranges[b] = r
+        i, j = (r * cos[b] - origin) * inv_res, (r * sin[b] - origin) * inv_res
+        if i >= lo and i < hi and j >= lo and j < hi:
+            flat[np.int64(i) * n + np.int64(j)] = 1.0
+            any_inside = True
+    return any_inside
+
+
+@_jit
+def _levels(conv, lethal_half, level):
+    """Cost levels from the convolution: the cone sum capped below 1, FFT round-off far from
+    any return zeroed, 1 where a return lies within the lethal disk (see CostMap)."""
+    for c in range(conv.shape[0]):
+        q = F32(min(conv[c], 0.999))
+        q = F32(0.0) if q < F32(1e-4) else q
+        level[c] = F32(1.0) if conv[c] > lethal_half else q
+
+
+@_jit
+def _unknown(level, ranges, cell_beam, cell_range):
+    """Cells behind a return (farther along their beam than what it hit) are lethal."""
+    for c in range(level.shape[0]):
+        if cell_range[c] > ranges[cell_beam[c]]:
+            level[c] = F32(1.0)
+
+
+@_jit
+def _polar(u):
+    """Box-Muller's polar coordinates in place: u[0] holds log(1 - u0) and becomes the radius
+    sqrt(-2 log(1 - u0)), u[1] becomes the angle 2 pi u1."""
+    T, K = u.shape[1], u.shape[2]
+    for t in range(T):
+        for k in range(K):
+            u[0, t, k] = np.sqrt(u[0, t, k] * F32(-2.0))
+            u[1, t, k] = u[1, t, k] * F32(2 * math.pi)
+
+
+@_jit
+def _perturb(actions, rad, sigma, mean, low, high):
+    """actions (T, 2, K) holds cos and sin of the angles: the samples mean + sigma * radius *
+    (cos, sin), sample 0 the mean itself, each clipped to [low, high]."""
+    T, _, K = actions.shape
+    for t in range(T):
+        for i in range(2):
+            for k in range(K):
+                a = (actions[t, i, k] * rad[t, k]) * sigma[i] if k > 0 else F32(0.0)
+                a = a + mean[t, i]
+                a = low[i] if a < low[i] else a
+                actions[t, i, k] = high[i] if a > high[i] else a
+
+
 class CostMap:
     """Grid around the LiDAR, built from one scan, holding a cost level in [0, 1] per cell:
     1 where a footprint circle centred on the cell would touch a return (lethal), falling
@@ -247,10 +457,8 @@ class CostMap:
         # scratch, reused by every build (see MPPI._scratch)
         self.ranges = np.full(SCAN_BEAMS + 1, np.inf, dtype=np.float32)
         self.occ = np.zeros((self.n, self.n))
-        self.spectrum = np.empty_like(self.kernel_f)
+        self.half, self.spectrum = np.empty_like(self.kernel_f), np.empty_like(self.kernel_f)
         self.conv = np.empty((self.n, self.n))
-        self.behind = np.empty(self.n * self.n, dtype=np.float32)
-        self.mask = np.empty(self.n * self.n, dtype=bool)
         # the footprint capsule in cell units, for footprint()
         offsets = footprint_circles(cfg.length, cfg.width, cfg.collision_margin)[0]
         self.scale = np.float32(self.inv_res)
@@ -262,36 +470,21 @@ class CostMap:
         scan = np.asarray(scan, dtype=np.float64)
         if scan.shape != (SCAN_BEAMS,):
             raise ValueError(f"scan must have {SCAN_BEAMS} ranges, got shape {scan.shape}")
-        with np.errstate(invalid="ignore"):  # no return (see scan_points): 1 km away
-            valid = np.isfinite(scan) & (scan >= LIDAR_MIN_RANGE)
-        r = np.where(valid, scan, 1e3)  # far beyond the map
-        self.ranges[:SCAN_BEAMS] = r
-        # occupancy of the returns within the extent
-        i = (r * SCAN_COS - self.origin) * self.inv_res
-        j = (r * SCAN_SIN - self.origin) * self.inv_res
-        lo, hi = self.pad, self.n - self.pad
-        ok = (i >= lo) & (i < hi) & (j >= lo) & (j < hi)
-        level, mask = self.level, self.mask
-        if not ok.any():  # nothing within the extent: the convolution is zero (no FFT needed)
-            level.fill(0.0)
-            return self._unknown(level, mask)
-        self.occ.fill(0.0)
-        self.occ.reshape(-1)[i[ok].astype(np.int64) * self.n + j[ok].astype(np.int64)] = 1.0
-        spectrum = np.fft.rfft2(self.occ, out=self.spectrum)
-        spectrum *= self.kernel_f
-        # irfftn, not irfft2: numpy 2.4's irfft2 ignores out= (a fresh 100 KB array a build)
-        conv = np.fft.irfftn(self.spectrum, s=(self.n, self.n), axes=(0, 1),
-                             out=self.conv).reshape(-1)
-        np.minimum(conv, 0.999, out=level)
-        np.copyto(level, 0.0, where=level < 1e-4)  # FFT round-off far from any return
-        np.greater(conv, 0.5 * self.LETHAL, out=mask)
-        np.copyto(level, 1.0, where=mask)
-        return self._unknown(level, mask)
-
-    def _unknown(self, level: np.ndarray, mask: np.ndarray) -> "CostMap":
-        np.take(self.ranges, self.cell_beam, out=self.behind)
-        np.greater(self.cell_range, self.behind, out=mask)  # behind a return: unknown
-        np.copyto(level, 1.0, where=mask)
+        level = self.level
+        if not _occupancy(scan, SCAN_COS, SCAN_SIN, self.origin, self.inv_res, self.pad,
+                          self.n - self.pad, self.occ, self.ranges):
+            level.fill(0.0)  # nothing within the extent: the convolution is zero (no FFT)
+        else:
+            # rfft2 and irfftn as their per-axis transforms (what numpy does inside them, so
+            # the same numbers), without the wrappers' overhead; out= everywhere: numpy 2.4's
+            # irfft2 would allocate a fresh 100 KB array a build
+            np.fft.rfft(self.occ, axis=1, out=self.half)
+            np.fft.fft(self.half, axis=0, out=self.spectrum)
+            self.spectrum *= self.kernel_f
+            np.fft.ifft(self.spectrum, axis=0, out=self.half)
+            np.fft.irfft(self.half, n=self.n, axis=1, out=self.conv)
+            _levels(self.conv.reshape(-1), 0.5 * self.LETHAL, level)
+        _unknown(level, self.ranges, self.cell_beam, self.cell_range)
         return self
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -304,39 +497,16 @@ class CostMap:
     def footprint(self, x: np.ndarray, y: np.ndarray, cos: np.ndarray,
                   sin: np.ndarray) -> np.ndarray:
         """Highest cost level under the footprint capsule (footprint_circles) of car poses
-        given as the CG (x, y) in the LiDAR frame and the heading (cos, sin), all float32 of
-        one shape S. Returns an (S) array, valid until the next call with that shape. Beyond
+        given as the CG (x, y) in the LiDAR frame and the heading (cos, sin), all of one shape
+        S. Returns an (S) float32 array, valid until the next call with that shape. Beyond
         the map the nearest border cell answers, as in lookup()."""
-        b = self._scratch(x.shape)
-        c, g, idx = b.centre, b.circle, b.index
-        np.multiply(x, self.scale, out=c[0])  # the centre in cell units
-        np.multiply(y, self.scale, out=c[1])
-        c += self.shift
-        np.multiply(b.offsets, cos, out=g[0])  # the circles around it
-        np.multiply(b.offsets, sin, out=g[1])
-        g += c[:, None]
-        np.clip(g, 0, self.n - 0.5, out=g)  # beyond the map: the nearest border cell
-        np.copyto(idx, g, casting="unsafe")  # floor, as every entry is >= 0
-        flat = idx[0]
-        flat *= self.n
-        flat += idx[1]
-        np.take(self.level, flat, out=b.level, mode="clip")  # in the map already; "raise"
-        # would buffer the output (a fresh array the size of it on every call)
-        return np.max(b.level, axis=0, out=b.max)
-
-    def _scratch(self, shape: tuple) -> SimpleNamespace:
-        """The footprint lookup's arrays for poses of this shape, kept between calls (see
-        MPPI._scratch)."""
-        b = self.by_shape.get(shape)
-        if b is None:
-            m = len(self.offsets)
-            b = self.by_shape[shape] = SimpleNamespace(
-                centre=np.empty((2,) + shape, np.float32),
-                circle=np.empty((2, m) + shape, np.float32),
-                index=np.empty((2, m) + shape, np.intp),  # what take() wants
-                level=np.empty((m,) + shape, np.float32), max=np.empty(shape, np.float32),
-                offsets=self.offsets.reshape((m,) + (1,) * len(shape)))
-        return b
+        out = self.by_shape.get(x.shape)
+        if out is None:
+            out = self.by_shape[x.shape] = np.empty(x.shape, np.float32)
+        pose = [np.ascontiguousarray(a, np.float32).reshape(-1) for a in (x, y, cos, sin)]
+        _footprints(self.level, self.n, self.scale, self.shift, self.offsets, *pose,
+                    out.reshape(-1))
+        return out
 
 
 class Rollout(NamedTuple):
@@ -370,8 +540,8 @@ class MPPI:
         self.low = np.array([self.cfg.speed_min, -self.cfg.steer_max])
         self.high = np.array([self.cfg.speed_max, self.cfg.steer_max])
         self.sigma = np.array([self.cfg.noise_speed, self.cfg.noise_steer])
-        # the same, shaped (1, 2, 1) for the (T, 2, K) action samples
-        self.low32, self.high32, self.sigma32 = (a.astype(np.float32)[None, :, None]
+        # the same in float32, for the sampler
+        self.low32, self.high32, self.sigma32 = (a.astype(np.float32)
                                                  for a in (self.low, self.high, self.sigma))
         self.by_shape: dict = {}
         self.seed(seed)
@@ -399,13 +569,11 @@ class MPPI:
             f32 = np.float32
             b = self.by_shape[(T, K)] = SimpleNamespace(
                 uniform=np.empty((2, T, K), f32), actions=np.empty((T, 2, K), f32),
-                state=np.empty((T, 2, K), f32),
-                step=np.empty((T, 2, K), f32), weighted=np.empty((T, 2, K), f32),
-                hit=np.empty((T, K), bool),
+                weighted=np.empty((T, 2, K), f32), hit=np.empty((T, K), bool),
                 face_blocked=False,  # set by rollout_reward, read by solve's re-plan check
                 **{name: np.empty((T, K), f32) for name in (
-                    "tan", "turn", "yaw", "cos", "sin", "cos_b", "sin_b", "cos_h",
-                    "sin_h", "r", "tmp")})
+                    "v", "delta", "tan", "tmp", "yaw", "cos", "sin", "x", "y", "cos_h",
+                    "sin_h")})
         return b
 
     def predict(self, actions: np.ndarray, speed: float, steering: float, dt: float,
@@ -417,71 +585,22 @@ class MPPI:
         c = self.cfg
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
-        cmd = actions.astype(f32, copy=False)
+        cmd = np.ascontiguousarray(actions, f32)
         # actuators, step by step: steering slews at sv_max, speed follows the command with
         # the F1TENTH low-level gains (accelerate, brake, reverse, brake while reversing)
         gains = np.array([10 * c.a_max / 20.0, 10 * c.a_max / 5.0,
                           2 * c.a_max / 20.0, 2 * c.a_max / 5.0], dtype=f32) * f32(dt)
-        # speed and steering step together as rows of one (2, K) array per step
-        bound = np.array([[c.a_max * dt], [c.sv_max * dt]], dtype=f32)  # per step: dv, ddelta
-        low = -bound
-        state = b.state
-        prev = np.empty((2, K), f32)
-        prev[0], prev[1] = speed, steering
-        for t in range(T):
-            s = state[t]
-            np.subtract(cmd[t], prev, out=s)  # the errors
-            s[0] *= gains[((prev[0] <= 0) << 1) | (s[0] <= 0)]
-            np.minimum(s, bound, out=s)
-            np.maximum(s, low, out=s)
-            s += prev
-            prev = s
-        vs, deltas = state[:, 0], state[:, 1]
-        # kinematic bicycle at the CG: rates in one go over the horizon, then the running sums
-        # row by row (numpy's cumsum along the leading axis is ten times slower, and a matrix
-        # product with a triangle of ones wakes BLAS threads: slower, and jittery).
-        # tan and arctan cost four times a sin or cos in numpy's float32: tan(delta) is sin /
-        # cos, and the slip angle's cos and sin come from tan(beta) by a square root
-        tan_d = np.sin(deltas, out=b.tan)
-        tan_d /= np.cos(deltas, out=b.tmp)
-        turn = np.multiply(vs, tan_d, out=b.turn)  # yaw change per step
-        turn *= f32(dt / c.wheelbase)
-        if lateral_accel > 0:  # friction limit: |yaw rate| <= lateral_accel / |v|
-            limit = np.abs(vs, out=b.tmp)
-            np.maximum(limit, f32(0.1), out=limit)
-            np.divide(f32(lateral_accel * dt), limit, out=limit)
-            np.minimum(turn, limit, out=turn)
-            np.negative(limit, out=limit)
-            np.maximum(turn, limit, out=turn)
-        yaws = b.yaw
-        yaws[:] = turn
-        for t in range(1, T):
-            yaws[t] += yaws[t - 1]
-        cos_y, sin_y = np.cos(yaws, out=b.cos), np.sin(yaws, out=b.sin)
-        # heading = yaw before the step + beta, tan(beta) = lr / L tan(delta): by the angle
-        # sum, from the yaw's cos and sin one row earlier (row 0: yaw 0)
-        sin_b = np.multiply(tan_d, f32(c.lr / c.wheelbase), out=b.sin_b)  # tan(beta) for now
-        cos_b = np.multiply(sin_b, sin_b, out=b.cos_b)
-        cos_b += f32(1.0)
-        np.sqrt(cos_b, out=cos_b)  # sqrt(1 + tan^2)
-        sin_b /= cos_b
-        np.divide(f32(1.0), cos_b, out=cos_b)
-        cos_h, sin_h = b.cos_h, b.sin_h
-        cos_h[0], sin_h[0] = cos_b[0], sin_b[0]
-        np.multiply(cos_y[:-1], cos_b[1:], out=cos_h[1:])
-        cos_h[1:] -= np.multiply(sin_y[:-1], sin_b[1:], out=b.tmp[1:])
-        np.multiply(sin_y[:-1], cos_b[1:], out=sin_h[1:])
-        sin_h[1:] += np.multiply(cos_y[:-1], sin_b[1:], out=b.tmp[1:])
-        step = b.step
-        np.multiply(cos_h, vs, out=step[:, 0])
-        np.multiply(sin_h, vs, out=step[:, 1])
-        step *= f32(dt)
-        xy = step  # the positions, summed in place
-        for t in range(1, T):
-            xy[t] += xy[t - 1]
-        xs, ys = xy[:, 0], xy[:, 1]
-        xs -= f32(c.lidar_x)
-        return Rollout(xs, ys, yaws, vs, cos_y, sin_y, cos_h, sin_h, tan_d)
+        _actuators(cmd, f32(speed), f32(steering), gains, f32(c.a_max * dt), f32(c.sv_max * dt),
+                   b.v, b.delta)
+        # tan(delta) as sin / cos: numpy's float32 tan costs four times a sin or cos
+        tan_d = np.sin(b.delta, out=b.tan)
+        tan_d /= np.cos(b.delta, out=b.tmp)
+        lat_dt = f32(lateral_accel * dt) if lateral_accel > 0 else f32(0.0)
+        _yaw(b.v, tan_d, f32(dt / c.wheelbase), lat_dt, b.yaw)
+        cos_y, sin_y = np.cos(b.yaw, out=b.cos), np.sin(b.yaw, out=b.sin)
+        _positions(b.v, tan_d, cos_y, sin_y, f32(c.lr / c.wheelbase), f32(dt), f32(c.lidar_x),
+                   b.x, b.y, b.cos_h, b.sin_h)
+        return Rollout(b.x, b.y, b.yaw, b.v, cos_y, sin_y, b.cos_h, b.sin_h, tan_d)
 
     def rollout_reward(self, actions: np.ndarray, speed: float, steering: float,
                        dt: float | None = None, reset_mode: bool = False) -> np.ndarray:
@@ -490,53 +609,32 @@ class MPPI:
         I the footprint capsule touching a lethal cell:
             Eq. (2)                      w_v v (1 - I) - w_c |v| I
             beyond Eq. (2)               - w_stuck I - w_clear * clearance level
-        plus the terminal cost (see w_terminal).
+        plus the terminal cost (see w_terminal): w_terminal times the level under the final
+        footprint carried on straight along the last heading by v lookahead (reset_face m at
+        least in reset mode; 1 for a final pose in collision). Straight, not on the model's
+        arc: on this floor the car turns far wider than the kinematic model believes, and a
+        planner trusting the arc runs into the wall.
         A state in collision earns no speed reward (the wall stops the car) and costs w_stuck,
         and the clearance level rises to 1 over the last ``clearance`` metres before a
         collision: together they make reversing out of a contact the best plan, where Eq. (2)
         alone is flat. A rollout that has been clear and hits again stays in collision (it
-        cannot drive through the wall)."""
+        cannot drive through the wall). The scratch's hit array keeps every step's collision
+        state (solve's re-plan check reads it)."""
         c = self.cfg
         dt = c.dt if dt is None else dt
         T, _, K = actions.shape
         f32, b = np.float32, self._scratch(T, K)
         roll = self.predict(actions, speed, steering, dt,
                             c.reset_lateral_accel if reset_mode else 0.0)
-        xs, ys, vs, cos_y, sin_y = roll.x, roll.y, roll.v, roll.cos_yaw, roll.sin_yaw
-        # the footprint circles of every predicted state, looked up in one go
-        level = self.costmap.footprint(xs, ys, cos_y, sin_y)  # (T, K)
-        hit = np.greater_equal(level, 1.0, out=b.hit)
-        if hit.any():  # (most solves in open space have no hit at all)
-            # once clear, a new hit is a crash that lasts for the rest of the horizon
-            clear = ~hit[0]
-            for t in range(1, T):
-                crash = hit[t] & clear
-                if t + 1 < T:
-                    clear |= ~hit[t]
-                if crash.any():
-                    hit[t:] |= crash
-            np.copyto(level, 1.0, where=hit)
-            r = np.abs(vs, out=b.r)  # in collision: -(w_c |v| + w_stuck)
-            r *= f32(-c.w_c)
-            r -= f32(c.w_stuck)
-            np.copyto(r, np.multiply(vs, f32(c.w_v), out=b.tmp), where=~hit)  # clear: w_v v
-        else:
-            r = np.multiply(vs, f32(c.w_v), out=b.r)
-        level *= f32(c.w_clear)
-        r -= level
-        # terminal cost: the footprint carried on straight along the last heading. Straight,
-        # not on the model's arc: on this floor the car turns far wider than the kinematic
-        # model believes, and a planner trusting the arc runs into the wall
-        reach = vs[-1] * f32(c.lookahead)
-        if reset_mode and c.reset_face > 0:  # recovering: end the plan facing open space
-            reach = np.maximum(reach, f32(c.reset_face))
-        tx = xs[-1] + reach * roll.cos_heading[-1]
-        ty = ys[-1] + reach * roll.sin_heading[-1]
-        term = self.costmap.footprint(tx, ty, cos_y[-1], sin_y[-1])
-        term[hit[-1]] = 1.0
-        b.face_blocked = bool(reset_mode and c.reset_face > 0 and (term >= 1.0).all())
-        r[-1] -= f32(c.w_terminal) * term
-        return r.sum(axis=0, dtype=np.float64)
+        face = reset_mode and c.reset_face > 0  # recovering: end the plan facing open space
+        cm = self.costmap
+        blocked = _rewards(roll.x, roll.y, roll.v, roll.cos_yaw, roll.sin_yaw, roll.cos_heading,
+                           roll.sin_heading, cm.level, cm.n, cm.scale, cm.shift, cm.offsets,
+                           f32(c.w_v), f32(c.w_c), f32(c.w_stuck), f32(c.w_clear),
+                           f32(c.w_terminal), f32(c.lookahead),
+                           f32(c.reset_face) if face else f32(0.0), b.hit, reward := np.empty(K))
+        b.face_blocked = bool(face and blocked)
+        return reward
 
     def solve(self, scan: np.ndarray, speed: float, steering: float) -> np.ndarray:
         c = self.cfg
@@ -558,18 +656,13 @@ class MPPI:
         u = self.rng.random((2, T, K), dtype=f32, out=b.uniform)
         rad = np.subtract(f32(1.0), u[0], out=u[0])  # 1 - u in (0, 1], exact in float32
         np.log(rad, out=rad)  # (log1p is seven times slower in float32)
-        rad *= f32(-2.0)
-        np.sqrt(rad, out=rad)
-        u[1] *= f32(2 * math.pi)
+        _polar(u)  # radius sqrt(-2 log(1 - u0)), angle 2 pi u1
         actions = b.actions
         np.cos(u[1], out=actions[:, 0])
         np.sin(u[1], out=actions[:, 1])
-        actions *= rad[:, None]
-        actions *= self.sigma32
-        actions[:, :, 0] = 0.0  # the previous solution itself is always a candidate
-        actions += self.mean.astype(f32)[:, :, None]
-        np.maximum(actions, self.low32, out=actions)
-        np.minimum(actions, self.high32, out=actions)
+        # scaled by the radius and the noise, about the warm start, clipped to the limits; the
+        # previous solution itself (sample 0) is always a candidate
+        _perturb(actions, u[0], self.sigma32, self.mean.astype(f32), self.low32, self.high32)
         if c.stall_solves and self.stalled >= c.stall_solves:  # wedged: steer less (stall_steer)
             np.clip(actions[:, 1], -c.stall_steer, c.stall_steer, out=actions[:, 1])
         reward = self.rollout_reward(actions, speed, steering,

@@ -102,14 +102,16 @@ TARGETS = {
     # indicator, the contact side, the cost terms of rollout_reward, solve's reset rules and
     # update) and its model (the cost map and the kinematic prediction). Not the baseline
     # script (main, drive_episode: tests/test_user_facing.py), not the closed-loop resets and
-    # laps (seconds to minutes each)
+    # laps (seconds to minutes each). mutmut skips decorated functions, so not the compiled
+    # loops (@_jit) either: tests/test_mppi_compiled.py holds them bit for bit against the
+    # numpy formulation
     "mppi": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
              [f"mppi.x_{f}__mutmut_*" for f in ("footprint_circles", "capsule_returns",
                                                  "collision_indicator")]
              + [f"mppi.xǁMPPIǁ{f}__mutmut_*" for f in ("rollout_reward", "solve", "reset")]),
     "mppi_model": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
-                   [f"mppi.xǁCostMapǁ{f}__mutmut_*" for f in ("__init__", "build", "_unknown",
-                                                               "lookup", "footprint")]
+                   [f"mppi.xǁCostMapǁ{f}__mutmut_*" for f in ("__init__", "build", "lookup",
+                                                               "footprint")]
                    + ["mppi.xǁMPPIǁpredict__mutmut_*"]),
     "sac": ("sac.py", ["tests/test_sac.py", "-k", SAC_UNIT],
             [f"sac.x_{f}__mutmut_*" for f in ("td_target", "critic_loss", "policy_loss",
