@@ -139,3 +139,24 @@ def test_compiled_footprint_is_the_numpy_lookup_bit_for_bit():
     want = numpy_footprint(p.costmap, x, y, c, s)
     assert 0.0 < want.mean() < 1.0  # free, graded and lethal cells among them
     np.testing.assert_array_equal(p.costmap.footprint(x, y, c, s), want)
+
+
+STUDY_COMMIT = "af7493a"  # the last numpy planner: the calibration and the study ran its plans
+
+
+def test_plans_like_the_numpy_planner_of_the_study_in_lockstep_envs():
+    # tools/same_planner.py drives two envs in lockstep, one on this mppi.py and one on the
+    # study's: baseline, base and reset policy, plain sim and gap setting, with and without
+    # residual; every action, observation and reward must agree
+    import os
+    import subprocess
+    import sys
+    root = os.path.join(os.path.dirname(__file__), "..")
+    if subprocess.run(["git", "cat-file", "-e", f"{STUDY_COMMIT}^{{commit}}"], cwd=root,
+                      capture_output=True).returncode:
+        pytest.skip(f"commit {STUDY_COMMIT} is not in this clone's history")
+    out = subprocess.run([sys.executable, "tools/same_planner.py", "--against", STUDY_COMMIT,
+                          "--steps", "120", "--seeds", "1"], cwd=root, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"identical to {STUDY_COMMIT}: 480 env steps" in out.stdout
