@@ -545,6 +545,12 @@ class MPPI:
                                                  for a in (self.low, self.high, self.sigma))
         self.by_shape: dict = {}
         self.seed(seed)
+        if not MPPI.compiled:  # once per process, before any real-time loop could wait on it
+            MPPI.compiled = True
+            _compile_loops()
+
+    compiled = False
+    """whether this process has compiled (or loaded from the cache) the numba loops"""
 
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
@@ -679,6 +685,17 @@ class MPPI:
         first = mean[0].astype(np.float64)
         self.mean = np.concatenate((mean[1:], mean[-1:])).astype(np.float64)  # warm start
         return first
+
+
+def _compile_loops() -> None:
+    """Run every compiled loop once with the argument types of a solve, so that numba compiles
+    them (about 3 s on a fresh install) or loads them from its cache (0.1 s) now: a first solve
+    inside the real car's 20 ms loop would otherwise stall it for seconds."""
+    planner = MPPI(MPPIConfig(num_samples=2), seed=0)
+    planner.solve(np.full(SCAN_BEAMS, 0.3), 0.0, 0.0)  # returns within the map: the FFT path
+    planner.solve(np.full(SCAN_BEAMS, np.nan), 0.0, 0.0)  # none: the path without it
+    pose = np.zeros(2, np.float32)
+    planner.costmap.footprint(pose, pose, pose + 1, pose)
 
 
 # ---------------------------------------------------------------------------------------------
