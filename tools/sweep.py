@@ -47,7 +47,7 @@ GAP_ARGS = ["--env.obs-delay", "1", "--env.action-delay", "1", "--env.lidar-nois
             "--env.imu-noise", "0.05", "--env.tyre-model", "saturating"]
 DONE = "done.json"
 # what one Slurm job of a method asks for (a -residual variant asks what its base method does):
-# MPPI is single-threaded numpy; PPO and SAC are small MLPs next to a single-threaded sim;
+# MPPI is single-threaded (numpy and numba); PPO and SAC are small MLPs next to a single-threaded sim;
 # TD-MPC2 plans with a 5M-parameter world model every step, which wants a GPU
 RESOURCES = {"mppi": {"cpus": 1, "gpus": 0}, "ppo": {"cpus": 2, "gpus": 0},
              "sac": {"cpus": 2, "gpus": 0}, "tdmpc2": {"cpus": 4, "gpus": 1}}
