@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import mppi
 from mppi import MPPI, MPPIConfig, SCAN_BEAMS
 
 f32 = np.float32
@@ -139,6 +140,66 @@ def test_compiled_footprint_is_the_numpy_lookup_bit_for_bit():
     want = numpy_footprint(p.costmap, x, y, c, s)
     assert 0.0 < want.mean() < 1.0  # free, graded and lethal cells among them
     np.testing.assert_array_equal(p.costmap.footprint(x, y, c, s), want)
+
+
+
+def numpy_cost_map(cm, scan):
+    """The cost levels of one scan as the numpy build computed them."""
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(scan) & (scan >= mppi.LIDAR_MIN_RANGE)
+    r = np.where(valid, scan, 1e3)
+    ranges = np.append(r, np.inf).astype(f32)
+    i = (r * mppi.SCAN_COS - cm.origin) * cm.inv_res
+    j = (r * mppi.SCAN_SIN - cm.origin) * cm.inv_res
+    lo, hi = cm.pad, cm.n - cm.pad
+    ok = (i >= lo) & (i < hi) & (j >= lo) & (j < hi)
+    if ok.any():
+        occ = np.zeros((cm.n, cm.n))
+        occ.reshape(-1)[i[ok].astype(np.int64) * cm.n + j[ok].astype(np.int64)] = 1.0
+        conv = np.fft.irfftn(np.fft.rfft2(occ) * cm.kernel_f, s=(cm.n, cm.n),
+                             axes=(0, 1)).reshape(-1)
+        level = np.minimum(conv, 0.999).astype(f32)
+        level[level < f32(1e-4)] = 0.0
+        level[conv > 0.5 * cm.LETHAL] = 1.0
+    else:
+        level = np.zeros(cm.n * cm.n, f32)
+    level[cm.cell_range > ranges[cm.cell_beam]] = 1.0
+    return level
+
+
+def test_compiled_cost_map_build_is_the_numpy_build_bit_for_bit():
+    rng = np.random.default_rng(5)
+    p = MPPI(MPPIConfig(), seed=0)
+    scans = [corridor_scan(rng) for _ in range(20)]
+    scans += [np.full(SCAN_BEAMS, np.nan), np.full(SCAN_BEAMS, 10.0),  # nothing in the map
+              np.full(SCAN_BEAMS, 0.01), np.full(SCAN_BEAMS, 0.3)]  # below the minimum; boxed in
+    lethal = 0
+    for scan in scans:
+        want = numpy_cost_map(p.costmap, scan)
+        np.testing.assert_array_equal(p.costmap.build(scan).level, want)
+        lethal += (want == 1.0).any()
+    assert lethal >= 20
+
+
+def test_compiled_sampler_is_the_numpy_box_muller_bit_for_bit():
+    # solve's samples: mean + sigma * sqrt(-2 log(1 - u0)) * (cos, sin)(2 pi u1), sample 0 the
+    # mean itself, clipped; the same generator stream as the numpy planner
+    T, K = 10, 64
+    p = MPPI(MPPIConfig(num_samples=K), seed=3)
+    rng = np.random.default_rng(3)
+    scan = np.full(SCAN_BEAMS, 5.0)  # open space
+    for _ in range(3):
+        mean = p.mean.astype(f32)
+        p.solve(scan, 1.0, 0.1)
+        u = rng.random((2, T, K), dtype=f32)
+        rad = np.sqrt(np.log(f32(1.0) - u[0]) * f32(-2.0))
+        angle = u[1] * f32(2 * math.pi)
+        noise = np.stack((np.cos(angle), np.sin(angle)), axis=1) * rad[:, None]
+        noise = noise * p.sigma32[None, :, None]
+        noise[:, :, 0] = 0.0
+        want = np.minimum(np.maximum(noise + mean[:, :, None], p.low32[None, :, None]),
+                          p.high32[None, :, None])
+        np.testing.assert_array_equal(p._scratch(T, K).actions, want)
 
 
 STUDY_COMMIT = "af7493a"  # the last numpy planner: the calibration and the study ran its plans
