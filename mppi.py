@@ -215,8 +215,9 @@ def collision_indicator(scan: np.ndarray, margin: float = 0.05, length: float = 
 # cost map) operations the vectorised numpy code did, in its order (numba without fastmath
 # contracts no multiply-add), so every plan is bit for bit the numpy planner's, which the
 # calibration and the study ran (tests/test_mppi_compiled.py). The FFT, sin, cos and log stay
-# numpy's (its SIMD sin is several times faster than a scalar libm call). Compiled on first use
-# (about 3 s) and cached beside the source (cache=True), so later processes load it in 0.1 s.
+# numpy's (its SIMD sin is several times faster than a scalar libm call). Compiled when a process
+# builds its first planner (about 3 s, _compile_loops) and cached beside the source
+# (cache=True), so later processes load them in about 0.4 s.
 # ---------------------------------------------------------------------------------------------
 _jit = numba.njit(cache=True, nogil=True)
 F32 = np.float32
