@@ -44,7 +44,8 @@ TDMPC2_UNIT = "rule"
 TDMPC2_RULES = [("TDMPC2", "td_target"), ("TDMPC2", "world_model_loss"), ("TDMPC2", "policy_loss"),
                 ("TDMPC2", "estimate_value"), ("WorldModel", "q")]
 
-MPPI_FAST = "not reset_policy_ and not default_track"
+# (the lockstep test against the study's commit runs two envs for a few hundred steps: 10 s)
+MPPI_FAST = "not reset_policy_ and not default_track and not lockstep"
 
 # the codecs' fuzz tests of 500-2000 examples each: a minute per mutant of the decoder under
 # load; left out, they can only lower the score (their decisive cases are explicit tests)
@@ -105,11 +106,12 @@ TARGETS = {
     # laps (seconds to minutes each). mutmut skips decorated functions, so not the compiled
     # loops (@_jit) either: tests/test_mppi_compiled.py holds them bit for bit against the
     # numpy formulation
-    "mppi": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
+    "mppi": ("mppi.py", ["tests/test_mppi.py", "tests/test_mppi_compiled.py", "-k", MPPI_FAST],
              [f"mppi.x_{f}__mutmut_*" for f in ("footprint_circles", "capsule_returns",
                                                  "collision_indicator")]
              + [f"mppi.xǁMPPIǁ{f}__mutmut_*" for f in ("rollout_reward", "solve", "reset")]),
-    "mppi_model": ("mppi.py", ["tests/test_mppi.py", "-k", MPPI_FAST],
+    "mppi_model": ("mppi.py", ["tests/test_mppi.py", "tests/test_mppi_compiled.py", "-k",
+                             MPPI_FAST],
                    [f"mppi.xǁCostMapǁ{f}__mutmut_*" for f in ("__init__", "build", "lookup",
                                                                "footprint")]
                    + ["mppi.xǁMPPIǁpredict__mutmut_*"]),
