@@ -8,6 +8,7 @@ modes are compared too. Exits 1 at the first difference.
     python tools/same_planner.py --against af7493a [--steps 2000] [--seeds 1 2]
 """
 import argparse
+import dataclasses
 import importlib.util
 import os
 import subprocess
@@ -20,7 +21,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 import envs  # noqa: E402
 import mppi  # noqa: E402
-from tools.sweep import GAP_ARGS  # noqa: E402
+from tools.calibrate import GAP  # noqa: E402  (the sweep's --gap as EnvConfig fields)
 
 
 def load_planner(rev: str):
@@ -40,22 +41,13 @@ def load_planner(rev: str):
     return module
 
 
-def gap_config() -> dict:
-    """The sweep's --gap flags as EnvConfig fields."""
-    flags = dict(zip(GAP_ARGS[::2], GAP_ARGS[1::2]))
-    out = {}
-    for flag, value in flags.items():
-        name = flag.removeprefix("--env.").replace("-", "_")
-        kind = type(getattr(envs.EnvConfig(), name))
-        out[name] = kind(value)
-    return out
-
-
-def base_policy(module, cfg):
-    return module.MPPI(module.MPPIConfig(
-        temperature=cfg.base_temperature, num_samples=cfg.base_samples,
-        speed_min=cfg.speed_min, speed_max=cfg.speed_max, steer_max=cfg.steer_max,
-        collision_margin=cfg.collision_margin))
+def base_policies(module, cfg):
+    """The env's base / reset policy from this checkout, and at ``module`` the same settings
+    (envs.base_policy's) in the fields its MPPIConfig has."""
+    new = envs.base_policy(cfg)
+    fields = {f.name for f in dataclasses.fields(module.MPPIConfig)}
+    same = {k: v for k, v in dataclasses.asdict(new.cfg).items() if k in fields}
+    return module.MPPI(module.MPPIConfig(**same)), new
 
 
 def same_rollouts(a, b, rng, reading) -> None:
@@ -87,9 +79,10 @@ def main() -> None:
     for gap in (False, True):
         for residual in (False, True):
             for seed in a.seeds:
-                cfg = envs.EnvConfig(**(gap_config() if gap else {}))
-                env_a = envs.make(cfg, residual=residual, base=base_policy(old, cfg))
-                env_b = envs.make(cfg, residual=residual, base=base_policy(mppi, cfg))
+                cfg = envs.EnvConfig(**(GAP if gap else {}))
+                base_a, base_b = base_policies(old, cfg)
+                env_a = envs.make(cfg, residual=residual, base=base_a)
+                env_b = envs.make(cfg, residual=residual, base=base_b)
                 drive_a = old.baseline_planner(cfg, seed=seed)
                 drive_b = mppi.baseline_planner(cfg, seed=seed)
                 env_a.reset(seed=seed)
