@@ -668,6 +668,9 @@ def main() -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
+    # the motor state before anyone can know the ports: a car that connects (and brakes) while
+    # this thread is still starting its loop is then reported as a change, not taken as the start
+    motor, last = emu.car.motor, time.monotonic()
     print(f"emulated VESC on {emu.vesc.port}, emulated UST-20LX on {emu.ust.host}:{emu.ust.port}"
           f", emulated gamepad on {emu.gamepad.port}")
     print("flags: " + " ".join(emu.flags))
@@ -677,7 +680,6 @@ def main() -> None:
     threading.Thread(target=gamepad_keys, args=(emu, 5, 4), name="emu-keys",
                      daemon=True).start()
     try:
-        motor, last = emu.car.motor, time.monotonic()
         while True:
             time.sleep(PERIOD)
             now = time.monotonic()
