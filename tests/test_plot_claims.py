@@ -146,3 +146,21 @@ def test_a_missing_readme_is_one_line(tmp_path):
     with pytest.raises(SystemExit) as e:
         plot.main([str(tmp_path), "--readme", str(tmp_path / "nope.md")])
     assert str(e.value).startswith("error: --readme")
+
+
+def test_a_verdict_on_fewer_seeds_than_the_study_runs_is_marked_provisional():
+    # TD-MPC2 (3 seeds in the study) with 1 finished run, peaking and varying most; SAC with 4
+    # of its 5: the claims that rest on them say so, the PPO claim (5 seeds each) does not
+    rng = np.random.default_rng(1)
+    runs = [r for r in study() if not (r.method == "sac" and r.seed == 5)]
+    runs.append(curve("tdmpc2", 1, 1500 * (np.arange(200) % 2) + rng.normal(0, 5, 200)))
+    v = verdicts(plot.claims_table(runs, reps=200))
+    assert v["PPO improves little with or without residual"] == "reproduced"
+    assert v["TD-MPC2 has higher peaks and larger episode-to-episode variance"] == \
+        "reproduced (provisional: sac 4 of 5, tdmpc2 1 of 3 seeds)"
+    assert v["SAC and TD-MPC2 surpass MPPI after about 100 episodes"].endswith(
+        "(provisional: sac 4 of 5, tdmpc2 1 of 3 seeds)")
+    runs += [curve("tdmpc2", s, 1500 * (np.arange(200) % 2) + rng.normal(0, 5, 200))
+             for s in (2, 3)]
+    v = verdicts(plot.claims_table([r for r in runs if r.method != "sac"], reps=200))
+    assert v["TD-MPC2 has higher peaks and larger episode-to-episode variance"] == "reproduced"

@@ -226,6 +226,13 @@ SURPASS_WINDOW = (50, 150)   # "after about 100 episodes": the crossing lies in 
 SMOOTH_CROSS = 10            # episodes of the moving average that must exceed MPPI's mean
 SLOW_SHARE = 0.25            # "barely moving": over a quarter of the steps below 0.3 m/s
 FLIPS_PER_100 = 5.0          # "oscillating": 5 or more speed-command sign changes per 100 steps
+# The study's seeds per method (5; TD-MPC2's variants 3, its reduction's budget): a verdict that
+# rests on a method with fewer finished runs says so, "provisional", with the counts.
+STUDY_SEEDS, STUDY_SEEDS_TDMPC2 = 5, 3
+
+
+def study_seeds(method: str) -> int:
+    return STUDY_SEEDS_TDMPC2 if method.startswith("tdmpc2") else STUDY_SEEDS
 
 
 def poi(x: list[Run], y: list[Run], reps: int = 2000, seed: int = 0):
@@ -272,7 +279,12 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
     g, gg = by_method(sim), by_method(gap or [])
     out = ["| claim (paper) | rule | verdict | the figures that decide it |", "|---|---|---|---|"]
 
-    def row(claim, rule, verdict, figures):
+    def row(claim, rule, verdict, figures, uses=()):
+        """uses: (groups, methods) pairs the verdict rests on, checked for the study's seeds."""
+        short = [f"{m} {len(gr[m])} of {study_seeds(m)}" for gr, ms in uses for m in ms
+                 if m in gr and len(gr[m]) < study_seeds(m)]
+        if short and verdict != "not measured":
+            verdict += f" (provisional: {', '.join(dict.fromkeys(short))} seeds)"
         out.append(f"| {claim} | {rule} | {verdict} | {figures} |")
 
     def missing(groups, *ms):
@@ -292,7 +304,7 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
             ok += b <= 0 and gain < 150
             figs.append(f"{m}: vs MPPI {f}, gain {gain:.0f}")
         row("PPO improves little with or without residual", rule,
-            verdicts[ok], "; ".join(figs))
+            verdicts[ok], "; ".join(figs), [(g, ("ppo", "ppo-residual", "mppi"))])
     # 2. SAC and TD-MPC2 surpass MPPI after about 100 episodes
     rule = (f"beats MPPI at the end and the {SMOOTH_CROSS}-episode mean first exceeds MPPI's "
             f"mean return between episodes {SURPASS_WINDOW[0]} and {SURPASS_WINDOW[1]}")
@@ -311,7 +323,7 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
         verdict = verdicts[ok] if len(have) == 2 else (
             f"{'reproduced' if ok else 'not reproduced'} for {have[0]} "
             f"({missing(g, 'sac', 'tdmpc2')[0]} not measured)")
-        row(claim, rule, verdict, "; ".join(figs))
+        row(claim, rule, verdict, "; ".join(figs), [(g, [*have, "mppi"])])
     # 3. SAC (Residual) is the most stable and the highest at the end
     learners = [m for m in g if m != "mppi"]
     claim, rule = ("SAC (Residual) is most stable and highest at the end",
@@ -325,7 +337,8 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
         ok = (max(final, key=final.get) == "sac-residual") + (min(var, key=var.get) == "sac-residual")
         row(claim, rule, verdicts[ok] + ("" if "tdmpc2" in g else " (without TD-MPC2)"),
             "last 20: " + ", ".join(f"{m} {v:.0f}" for m, v in final.items())
-            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()))
+            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()),
+            [(g, learners)])
     # 4. TD-MPC2 has higher peaks and larger episode-to-episode variance
     claim, rule = ("TD-MPC2 has higher peaks and larger episode-to-episode variance",
                    "highest per-seed peak return (mean over seeds) and the largest variation")
@@ -336,7 +349,8 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
         var = {m: np.mean([variability(r) for r in g[m]]) for m in learners}
         ok = (max(peak, key=peak.get) == "tdmpc2") + (max(var, key=var.get) == "tdmpc2")
         row(claim, rule, verdicts[ok], "peak: " + ", ".join(f"{m} {v:.0f}" for m, v in peak.items())
-            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()))
+            + "; variation: " + ", ".join(f"{m} {v:.2f}" for m, v in var.items()),
+            [(g, learners)])
     # 5-7: the real world, proxied by the sim-to-real gap setting
     claim, rule = ("real world: only TD-MPC2 beats MPPI",
                    "in the gap setting TD-MPC2 beats MPPI and no other learner does")
@@ -352,7 +366,8 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
     else:
         ok = 2 if res["tdmpc2"][0] > 0 and all(res[m][0] <= 0 for m in gl if m != "tdmpc2") \
             else 1 if res["tdmpc2"][0] > 0 else 0
-        row(claim, rule, verdicts[ok], "; ".join(f"{m}: {f}" for m, (_, f) in res.items()))
+        row(claim, rule, verdicts[ok], "; ".join(f"{m}: {f}" for m, (_, f) in res.items()),
+            [(gg, [*gl, "mppi"])])
     claim = "real world: SAC becomes conservative, barely moving or oscillating"
     rule = (f"in the gap setting over the last {LAST} episodes, SAC has more than "
             f"{SLOW_SHARE:.0%} of its steps below 0.3 m/s or {FLIPS_PER_100:.0f}+ speed-command "
@@ -370,7 +385,7 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
         ok = 2 if slow > SLOW_SHARE or flips >= FLIPS_PER_100 else \
             1 if slow > ps or flips > pf else 0
         row(claim, rule, verdicts[ok], f"gap: {slow:.0%} slow, {flips:.1f} flips / 100 steps; "
-            f"plain: {ps:.0%} slow, {pf:.1f} flips / 100 steps")
+            f"plain: {ps:.0%} slow, {pf:.1f} flips / 100 steps", [(gg, ["sac"]), (g, ["sac"])])
     claim, rule = ("real world: residual learning helps little",
                    "in the gap setting no residual variant beats its plain one")
     pairs = [m for m in ("ppo", "sac", "tdmpc2") if m in gg and f"{m}-residual" in gg]
@@ -382,7 +397,8 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
         ok = 2 if helps == 0 else 1 if helps < len(pairs) else 0
         row(claim, rule, verdicts[ok] + ("" if len(pairs) == 3 else
                                          f" ({', '.join(pairs)} only)"),
-            "; ".join(f"{m}-residual vs {m}: {f}" for m, (_, f) in res.items()))
+            "; ".join(f"{m}-residual vs {m}: {f}" for m, (_, f) in res.items()),
+            [(gg, [*pairs, *(f"{m}-residual" for m in pairs)])])
     return "\n".join(out) + "\n"
 
 
