@@ -164,3 +164,24 @@ def test_a_verdict_on_fewer_seeds_than_the_study_runs_is_marked_provisional():
              for s in (2, 3)]
     v = verdicts(plot.claims_table([r for r in runs if r.method != "sac"], reps=200))
     assert v["TD-MPC2 has higher peaks and larger episode-to-episode variance"] == "reproduced"
+
+
+def test_a_resumed_runs_wall_clock_is_the_sum_of_its_attempts(tmp_path):
+    # two attempts of one run (a hard kill between them, so the sweep counted only the last,
+    # 300 s): 600 s and 300 s of events, 3400 s apart; the table's wall-clock is 900 s
+    import json
+
+    from torch.utils.tensorboard import SummaryWriter
+    run = tmp_path / "sweep_sim" / "tdmpc2__s1"
+    tb = run / "runs" / "ResetFreeRacing-v0__tdmpc2__1__1"
+    for part, (t0, t1, episodes) in enumerate([(1000.0, 1600.0, (1, 2)), (5000.0, 5300.0, (3,))]):
+        w = SummaryWriter(str(tb), filename_suffix=f".{part}")
+        for k, t in zip(episodes, np.linspace(t0, t1, len(episodes) + 1)[1:]):
+            w.add_scalar("charts/episodic_return", 10.0 * k, 100 * k, walltime=t)
+        w.add_text("hyperparameters", "config", 100 * episodes[0], walltime=t0)  # its start
+        w.close()
+    (run / "done.json").write_text(json.dumps({"seconds": 300.0, "rc": 0}))
+    (r,) = plot.load_sweep(str(tmp_path / "sweep_sim"))
+    assert r.returns.tolist() == [10.0, 20.0, 30.0] and r.seconds == pytest.approx(900.0)
+    (run / "done.json").write_text(json.dumps({"seconds": 1000.0, "rc": 0}))  # it counted all
+    assert plot.load_sweep(str(tmp_path / "sweep_sim"))[0].seconds == pytest.approx(1000.0)

@@ -67,6 +67,34 @@ def test_sweep_runs_then_resumes_without_redoing(swept):
     assert "--resume" in open(out / "ppo__s1" / "log.txt").read()
 
 
+def test_a_killed_sweep_keeps_the_runs_wall_clock(tmp_path):
+    # SIGKILL to the sweep and its script (a session's hard end): the finally that writes the
+    # run's elapsed time never runs, so the sweep must have kept it on disk as it went
+    out = tmp_path / "sweep_sim"
+    proc = subprocess.Popen([sys.executable, f"{REPO}/tools/sweep.py", "--out", str(out),
+                             "--methods", "sac", "--seeds", "1", "--total-episodes", "100000",
+                             "--args", TINY], cwd=tmp_path, env=dict(os.environ, PYTHONPATH=REPO),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while not glob.glob(f"{out}/sac__s1/runs/*/checkpoint.pt"):
+            assert time.time() < deadline and proc.poll() is None, "no checkpoint"
+            time.sleep(0.05)
+        started = time.time()
+        time.sleep(12)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    kept = float((out / "sac__s1" / "elapsed.txt").read_text())
+    assert 12 - 5 - 0.5 <= kept <= time.time() - started + 60  # within one write interval (5 s)
+    ep, _ = ckpt_episode(out / "sac__s1")
+    r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "sac", "--seeds", "1",
+             "--total-episodes", str(ep + 1), "--args", TINY], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.load(open(out / "sac__s1" / "done.json"))["seconds"] > kept  # both attempts
+
+
 def test_print_commands(swept):
     out, _ = swept
     r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "ppo", "sac-residual",

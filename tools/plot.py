@@ -40,7 +40,7 @@ class Run:
     returns: np.ndarray  # per episode
     steps: np.ndarray  # global env step at each episode's end
     collisions: int  # cumulative terminated episodes at the end
-    seconds: float  # wall-clock of the run
+    seconds: float  # wall-clock of the run, over all its attempts (event_seconds)
     stuck_resets: int  # resets that hit the reset policy's step cap (the car never got free)
     longest_reset: int = 0  # steps of the run's longest reset (mppi.MPPIConfig.stall_solves)
     eval_folders: list[str] = field(default_factory=list)
@@ -82,8 +82,9 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
         seconds = None
         if os.path.isfile(done):
             seconds = json.load(open(done)).get("seconds")
-        if seconds is None:  # from the event times (first to last scalar)
-            seconds = ret[-1].wall_time - min(v[0].wall_time for v in s.values())
+        # the sweep's count misses the attempts that a hard kill ended before it could write;
+        # each attempt's event file spans that attempt's driving and updates
+        seconds = max(seconds or 0.0, event_seconds(tb[-1]))
         coll = s.get("charts/collisions", [])
         resets = [(e.step, e.value) for e in s.get("charts/reset_steps", [])]
         steps = np.array([e.step for e in ret])
@@ -100,6 +101,19 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
                         driven_before=driven_before(steps, per_ep["lengths"], resets),
                         **per_ep))
     return runs
+
+
+def event_seconds(folder: str) -> float:
+    """Wall-clock of a run from its TensorBoard files: the sum over its event files (one per
+    attempt, a resumed run has several) of first to last event, so the time between an
+    interrupted attempt and its resumption does not count."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    total = 0.0
+    for f in glob.glob(os.path.join(folder, "events.out.tfevents.*")):
+        # the summaries only: a run writes its config at the start of each attempt
+        times = [e.wall_time for e in EventFileLoader(f).Load() if e.HasField("summary")]
+        total += max(times) - min(times) if times else 0.0
+    return total
 
 
 def driven_before(steps: np.ndarray, lengths: np.ndarray, resets: list) -> np.ndarray:

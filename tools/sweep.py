@@ -240,6 +240,9 @@ def planned(a: argparse.Namespace, method: str, seed: int) -> tuple[str, list[st
     return state, command(a, method, seed) + (["--resume", ckpt] if ckpt else [])
 
 
+ELAPSED_EVERY = 5.0  # seconds between writes of a running run's elapsed.txt
+
+
 def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
             on_start=None, preexec_fn=None) -> tuple[str, int, float]:
     """Run, resume or skip one run in its folder. Both launchers call this (Slurm's inside the
@@ -257,7 +260,15 @@ def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS=str(max(threads_of(a, method), 1)))
     elapsed = os.path.join(folder, "elapsed.txt")
+    before = float(open(elapsed).read()) if os.path.isfile(elapsed) else 0.0  # earlier attempts
     t0 = time.time()
+
+    def keep_elapsed() -> float:
+        seconds = before + time.time() - t0
+        with open(elapsed, "w") as f:
+            f.write(f"{seconds:.1f}")
+        return seconds
+
     try:
         with open(os.path.join(folder, "log.txt"), "a") as log:
             log.write(f"{header}$ {shlex.join(cmd)}\n")
@@ -266,11 +277,14 @@ def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
                                   preexec_fn=preexec_fn) as proc:
                 if on_start is not None:
                     on_start(proc)
-                rc = proc.wait()
+                while True:  # on disk as it goes: a SIGKILL (a session's or a node's end)
+                    try:      # skips the finally below
+                        rc = proc.wait(timeout=ELAPSED_EVERY)
+                        break
+                    except subprocess.TimeoutExpired:
+                        keep_elapsed()
     finally:  # also when a preempted job exits from here: wall-clock over all attempts
-        seconds = time.time() - t0 + (float(open(elapsed).read()) if os.path.isfile(elapsed) else 0)
-        with open(elapsed, "w") as f:
-            f.write(f"{seconds:.1f}")
+        seconds = keep_elapsed()
     if rc == 0:
         with open(os.path.join(folder, DONE), "w") as f:
             json.dump({"command": shlex.join(cmd), "seconds": seconds, "rc": rc,
