@@ -105,12 +105,12 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
 
 def event_seconds(folder: str) -> float:
     """Wall-clock of a run from its TensorBoard files: the sum over its event files (one per
-    attempt, a resumed run has several) of first to last event, so the time between an
+    attempt, a resumed run has several) of first to last summary, so the time between an
     interrupted attempt and its resumption does not count."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
     total = 0.0
     for f in glob.glob(os.path.join(folder, "events.out.tfevents.*")):
-        # the summaries only: a run writes its config at the start of each attempt
+        # not the file-version record: a run writes its config at the start of each attempt
         times = [e.wall_time for e in EventFileLoader(f).Load() if e.HasField("summary")]
         total += max(times) - min(times) if times else 0.0
     return total
