@@ -257,3 +257,50 @@ def test_slurm_dry_run_resources_and_no_slurm(tmp_path):
             cwd=tmp_path)
     assert r.returncode != 0 and "--resources 'tdmpc2=gpu:1'" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
+    # a sweep folder is git-ignored and lost with its machine; the archive is what gets
+    # committed, so tools/plot.py must read it exactly as it reads the sweep
+    import shutil
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import plot
+    out = tmp_path / "sweep_sim"
+    assert sweep(out).returncode == 0
+    r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "ppo", "--seeds", "1",
+             "--eval", "2", "--args", TINY], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    shutil.copytree(out / "ppo__s1", out / "sac__s1")  # an interrupted run: no done.json
+    os.remove(out / "sac__s1" / "done.json")
+    (out / "notes").mkdir()
+    dest = tmp_path / "archive"
+    r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "2 finished run(s)" in r.stdout
+    kept = {os.path.relpath(f, dest) for f in glob.glob(f"{dest}/**", recursive=True)
+            if os.path.isfile(f)}
+    assert not any(f.endswith(".pt") for f in kept) and glob.glob(f"{out}/ppo__s1/runs/*/*.pt")
+    assert not any(f.startswith(("sweep_sim/sac__s1", "sweep_sim/notes")) for f in kept)
+    assert {"sweep_sim/ppo__s1/done.json", "sweep_sim/mppi__s1/log.txt"} <= kept
+    assert len([f for f in kept if "_eval/paths/episode_" in f]) == 2
+    a, b = plot.load_sweep(str(out)), plot.load_sweep(str(dest / "sweep_sim"))
+    assert [(x.method, x.seed) for x in a] == [(x.method, x.seed) for x in b] == [
+        ("mppi", 1), ("ppo", 1)]
+    for x, y in zip(a, b):
+        assert x.returns.tolist() == y.returns.tolist() and x.steps.tolist() == y.steps.tolist()
+        assert x.seconds == y.seconds and x.collisions == y.collisions
+        assert [os.path.basename(f) for f in x.eval_folders] == [
+            os.path.basename(f) for f in y.eval_folders]
+        assert [os.path.basename(f) for f in plot.path_files(x.folder)] == [
+            os.path.basename(f) for f in plot.path_files(y.folder)] != []
+    # a second pass copies nothing; a run that finishes later is picked up
+    r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
+    assert "2 finished run(s), 0 file(s) copied" in r.stdout, r.stdout
+    shutil.copy(out / "ppo__s1" / "done.json", out / "sac__s1" / "done.json")
+    r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
+    assert "3 finished run(s)" in r.stdout and (dest / "sweep_sim" / "sac__s1").is_dir()
+    # bad input is one line
+    r = run([f"{REPO}/tools/archive.py", str(tmp_path / "nope")], cwd=tmp_path)
+    assert r.returncode != 0 and r.stderr.strip().startswith("error:")
+    r = run([f"{REPO}/tools/archive.py", str(dest / "sweep_sim"), "--to", str(dest)], cwd=tmp_path)
+    assert r.returncode != 0 and "its own archive" in r.stderr and "Traceback" not in r.stderr

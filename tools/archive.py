@@ -1,0 +1,76 @@
+"""Keep a sweep's finished runs in a folder small enough to commit: their logs, not their weights.
+
+    python tools/archive.py runs/study_sim runs/study_gap --to results
+    python tools/plot.py results/study_sim results/study_gap --out docs/figures --claims
+
+A sweep folder (tools/sweep.py) holds checkpoints of several MB per run (TD-MPC2's replay
+buffer and models), so it is git-ignored, and it is lost with the machine it ran on. This copies
+what tools/plot.py reads, and nothing else, from every finished run (one with done.json):
+done.json, elapsed.txt, log.txt, and for the training run and its inference runs (runs/*_eval)
+the TensorBoard event files and the per-episode paths (paths/episode_*.npy). The copy keeps the
+sweep's layout, so tools/plot.py reads it as it reads the sweep. Unfinished runs are skipped;
+running it again copies only what is new or changed, so it can run while the sweep goes on.
+"""
+from __future__ import annotations
+
+import argparse
+import filecmp
+import glob
+import os
+import shutil
+import sys
+
+RUN_FILES = ("done.json", "elapsed.txt", "log.txt")  # a run folder's own files
+TB_FILES = ("events.out.tfevents.*", os.path.join("paths", "episode_*.npy"))  # per TB folder
+
+
+def kept_files(run: str) -> list[str]:
+    """The files of one run folder that the archive keeps, relative to it."""
+    rel = [f for f in RUN_FILES if os.path.isfile(os.path.join(run, f))]
+    for tb in sorted(glob.glob(os.path.join(run, "runs", "*"))):
+        if os.path.isdir(tb):
+            for pattern in TB_FILES:
+                rel += [os.path.relpath(f, run) for f in sorted(glob.glob(os.path.join(tb, pattern)))]
+    return rel
+
+
+def archive_sweep(sweep: str, dest: str) -> tuple[int, int]:
+    """Copy the finished runs of one sweep folder into dest; (runs archived, files copied)."""
+    runs = copied = 0
+    for key in sorted(os.listdir(sweep)):
+        run = os.path.join(sweep, key)
+        method, sep, seed = key.rpartition("__s")
+        if not (sep and seed.isdigit() and os.path.isfile(os.path.join(run, "done.json"))):
+            continue  # not a run folder, or still running / interrupted
+        runs += 1
+        for rel in kept_files(run):
+            src, dst = os.path.join(run, rel), os.path.join(dest, key, rel)
+            if os.path.isfile(dst) and filecmp.cmp(src, dst, shallow=False):
+                continue
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            shutil.copy2(src, dst)
+            copied += 1
+    return runs, copied
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("sweeps", nargs="+", help="sweep folders written by tools/sweep.py")
+    p.add_argument("--to", default="results",
+                   help="archive root: each sweep goes to TO/<its folder name> (default results)")
+    a = p.parse_args(argv)
+    for s in a.sweeps:
+        if not os.path.isdir(s):
+            sys.exit(f"error: {s} is not a folder")
+        if os.path.abspath(os.path.join(a.to, os.path.basename(os.path.normpath(s)))) == \
+                os.path.abspath(s):
+            sys.exit(f"error: {s} is its own archive; give --to another folder")
+    for s in a.sweeps:
+        dest = os.path.join(a.to, os.path.basename(os.path.normpath(s)))
+        runs, copied = archive_sweep(s, dest)
+        print(f"{s} -> {dest}: {runs} finished run(s), {copied} file(s) copied")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
