@@ -281,7 +281,8 @@ def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
             if os.path.isfile(f)}
     assert not any(f.endswith(".pt") for f in kept) and glob.glob(f"{out}/ppo__s1/runs/*/*.pt")
     assert not any(f.startswith(("sweep_sim/sac__s1", "sweep_sim/notes")) for f in kept)
-    assert {"sweep_sim/ppo__s1/done.json", "sweep_sim/mppi__s1/log.txt"} <= kept
+    assert {"sweep_sim/ppo__s1/done.json", "sweep_sim/mppi__s1/log.txt",
+            "sweep_sim/ppo__s1/eval_log.txt"} <= kept
     assert len([f for f in kept if "_eval/paths/episode_" in f]) == 2
     a, b = plot.load_sweep(str(out)), plot.load_sweep(str(dest / "sweep_sim"))
     assert [(x.method, x.seed) for x in a] == [(x.method, x.seed) for x in b] == [
