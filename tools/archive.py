@@ -5,11 +5,12 @@
 
 A sweep folder (tools/sweep.py) holds checkpoints of several MB per run (TD-MPC2's replay
 buffer and models), so it is git-ignored, and it is lost with the machine it ran on. This copies
-what tools/plot.py reads, and nothing else, from every finished run (one with done.json):
-done.json, elapsed.txt, log.txt and eval_log.txt, and for the training run and its inference runs (runs/*_eval)
-the TensorBoard event files and the per-episode paths (paths/episode_*.npy). The copy keeps the
-sweep's layout, so tools/plot.py reads it as it reads the sweep. Unfinished runs are skipped;
-running it again copies only what is new or changed, so it can run while the sweep goes on.
+from every finished run (one with done.json) what tools/plot.py reads and the run's logs, and
+nothing else: done.json, elapsed.txt, log.txt and eval_log.txt, and for the training run and its
+inference runs (runs/*_eval) the TensorBoard event files and the per-episode paths
+(paths/episode_*.npy). The copy keeps the sweep's layout, so tools/plot.py reads it as it reads
+the sweep. Unfinished runs are skipped; running it again copies only what is new or changed, so
+it can run while the sweep goes on.
 """
 from __future__ import annotations
 
