@@ -83,10 +83,22 @@ def test_a_killed_sweep_keeps_the_runs_wall_clock(tmp_path):
             time.sleep(0.05)
         started = time.time()
         time.sleep(12)
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
+        os.kill(proc.pid, signal.SIGKILL)  # the sweep alone: its script drives on, holding the lock
         proc.wait()
-    kept = float((out / "sac__s1" / "elapsed.txt").read_text())
+        kept = float((out / "sac__s1" / "elapsed.txt").read_text())
+        # a second sweep over the same folder leaves the run alone (no second script beside it)
+        r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "sac", "--seeds", "1",
+                 "--total-episodes", "100000", "--args", TINY], cwd=tmp_path)
+        assert r.returncode == 0 and "sac__s1: skipped, another sweep is running it" in r.stdout, \
+            r.stdout + r.stderr
+        log = (out / "sac__s1" / "log.txt").read_text().splitlines()
+        assert sum(line.startswith("$ ") for line in log) == 1  # one command: the first sweep's
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # the script too (its group is the sweep's)
+        except ProcessLookupError:
+            pass
+        proc.wait()
     assert 12 - 5 - 0.5 <= kept <= time.time() - started + 60  # within one write interval (5 s)
     ep, _ = ckpt_episode(out / "sac__s1")
     r = run([f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "sac", "--seeds", "1",

@@ -12,10 +12,13 @@ or whose checkpoint / paths already reach the budget, is not redone; an interrup
 continues with --resume. Both launchers share that decision (status, run_one): --launcher local
 runs it in a process pool here, --launcher slurm submits one submitit job per run that calls the
 same run_one on a node (and again after a preemption or timeout: submitit requeues the job).
+A run folder is locked while its run goes (OUT/{method}__s{seed}/.running), so a second sweep
+over the same folder, started by mistake or to share the work, skips the runs that one holds.
 """
 from __future__ import annotations
 
 import argparse
+import fcntl
 import glob
 import json
 import os
@@ -241,13 +244,29 @@ def planned(a: argparse.Namespace, method: str, seed: int) -> tuple[str, list[st
 
 
 ELAPSED_EVERY = 5.0  # seconds between writes of a running run's elapsed.txt
+# a run folder's lock, held (flock) by the sweep that runs it: a second sweep over the same folder
+# skips the run instead of resuming the same checkpoint beside it, or deleting a run that has
+# not saved one yet; the OS drops the lock when its process dies, however it dies
+LOCK = ".running"
 
 
 def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
-            on_start=None, preexec_fn=None) -> tuple[str, int, float]:
+            on_start=None, preexec_fn=None) -> tuple[str, int | None, float]:
     """Run, resume or skip one run in its folder. Both launchers call this (Slurm's inside the
-    job, so a requeued job decides afresh); on_start gets the script's Popen."""
+    job, so a requeued job decides afresh); on_start gets the script's Popen. rc None: another
+    sweep holds the run's lock, so this one left it alone."""
     folder = os.path.join(a.out, run_key(method, seed))
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, LOCK), "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return run_key(method, seed), None, 0.0
+        return _run_locked(a, method, seed, folder, header, on_start, preexec_fn, lock.fileno())
+
+
+def _run_locked(a, method, seed, folder, header, on_start, preexec_fn,
+                lock_fd: int) -> tuple[str, int, float]:
     state, cmd = planned(a, method, seed)
     if state == "done":
         if not os.path.isfile(os.path.join(folder, DONE)):  # finished but not marked
@@ -273,8 +292,9 @@ def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
         with open(os.path.join(folder, "log.txt"), "a") as log:
             log.write(f"{header}$ {shlex.join(cmd)}\n")
             log.flush()
+            # the script shares the lock: a script that outlives its sweep still holds the run
             with subprocess.Popen(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                  preexec_fn=preexec_fn) as proc:
+                                  preexec_fn=preexec_fn, pass_fds=(lock_fd,)) as proc:
                 if on_start is not None:
                     on_start(proc)
                 while True:  # on disk as it goes: a SIGKILL (a session's or a node's end)
@@ -353,6 +373,9 @@ class SlurmRun(submitit.helpers.Checkpointable):
         key, rc, seconds = run_one(a, method, seed, header, on_start=self._started,
                                    preexec_fn=_ignore_preemption_signals)
         self.pid = None
+        if rc is None:
+            raise RuntimeError(f"{key}: another sweep or job is running it (it holds "
+                               f"{os.path.join(a.out, key, LOCK)}); this job did nothing")
         if rc != 0:  # the job ends FAILED; a rerun of the sweep resumes what was saved
             raise RuntimeError(f"{key}: the script exited with rc {rc}, see "
                                f"{os.path.join(a.out, key, 'log.txt')}")
@@ -476,6 +499,10 @@ def main(argv=None) -> int:
         futures = [pool.submit(run_one, a, m, s) for m, s in pending]
         for fut in as_completed(futures):
             key, rc, sec = fut.result()
+            if rc is None:
+                print(f"{key}: skipped, another sweep is running it (it holds "
+                      f"{os.path.join(a.out, key, LOCK)})", flush=True)
+                continue
             failed += rc != 0
             print(f"{key}: {'ok' if rc == 0 else f'FAILED (rc {rc}), see log.txt'} "
                   f"in {sec / 60:.1f} min (sweep {(time.time() - t0) / 60:.1f} min)", flush=True)
