@@ -40,7 +40,7 @@ def archive_sweep(sweep: str, dest: str) -> tuple[int, int]:
     runs = copied = 0
     for key in sorted(os.listdir(sweep)):
         run = os.path.join(sweep, key)
-        method, sep, seed = key.rpartition("__s")
+        _, sep, seed = key.rpartition("__s")
         if not (sep and seed.isdigit() and os.path.isfile(os.path.join(run, "done.json"))):
             continue  # not a run folder, or still running / interrupted
         runs += 1

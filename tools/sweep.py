@@ -275,7 +275,6 @@ def _run_locked(a, method, seed, folder, header, on_start, preexec_fn,
         return run_key(method, seed), 0, 0.0
     if state == "new" and os.path.isdir(os.path.join(folder, "runs")):  # partial, no checkpoint
         shutil.rmtree(os.path.join(folder, "runs"))
-    os.makedirs(folder, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS=str(max(threads_of(a, method), 1)))
     elapsed = os.path.join(folder, "elapsed.txt")
