@@ -21,8 +21,9 @@ import os
 import shutil
 import sys
 
+from plot import path_files  # tools/plot.py: the per-episode paths it draws
+
 RUN_FILES = ("done.json", "elapsed.txt", "log.txt", "eval_log.txt")  # a run folder's own
-TB_FILES = ("events.out.tfevents.*", os.path.join("paths", "episode_*.npy"))  # per TB folder
 
 
 def kept_files(run: str) -> list[str]:
@@ -30,8 +31,8 @@ def kept_files(run: str) -> list[str]:
     rel = [f for f in RUN_FILES if os.path.isfile(os.path.join(run, f))]
     for tb in sorted(glob.glob(os.path.join(run, "runs", "*"))):
         if os.path.isdir(tb):
-            for pattern in TB_FILES:
-                rel += [os.path.relpath(f, run) for f in sorted(glob.glob(os.path.join(tb, pattern)))]
+            files = sorted(glob.glob(os.path.join(tb, "events.out.tfevents.*"))) + path_files(tb)
+            rel += [os.path.relpath(f, run) for f in files]
     return rel
 
 
