@@ -563,6 +563,20 @@ class MPPI:
         self.recovering = False  # set by the env while its reset-free reset drives
         self.stalled = 0  # solves of that reset with the car at rest
 
+    def snapshot(self) -> dict:
+        """What carries from one solve to the next (the warm start, the reset-mode counters and
+        the sampler's RNG), as plain values: an exact resume restores it."""
+        return {"rng": self.rng.bit_generator.state, "mean": self.mean.tolist(),
+                "since_collision": int(self.since_collision), "recovering": bool(self.recovering),
+                "stalled": int(self.stalled)}
+
+    def restore(self, state: dict) -> None:
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
+        self.mean = np.asarray(state["mean"], dtype=np.float64).reshape(self.cfg.horizon, 2)
+        self.since_collision, self.recovering = state["since_collision"], state["recovering"]
+        self.stalled = state["stalled"]
+
     def __call__(self, reading) -> np.ndarray:
         """Base-policy interface of envs.mdp: a Reading in, an action out."""
         return self.solve(reading.scan, reading.speed, reading.steering)

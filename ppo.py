@@ -589,14 +589,16 @@ def main() -> None:
             "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
             "obs_rms": normalize.rms.state_dict(), "return_rms": scale_reward.rms.state_dict(),
             "rollout": buffer_to_torch(rollout), "global_step": global_step, "episode": episode,
-            "collisions": collisions, "updates": updates, "run_name": run_name, "rng": rng_state()})
+            "collisions": collisions, "updates": updates, "run_name": run_name, "rng": rng_state(),
+            # the cars where they stand (None: the real car), and which wait for the update
+            "env": [env.unwrapped.snapshot() for env in cars], "running": list(running)})
 
     maps = [action_map(env) for env in cars]
     obs = [None] * args.num_envs
     running = [True] * args.num_envs  # False: episode over, paused until the update
 
-    def new_episode(i: int, first_obs) -> None:
-        obs[i] = normalize(first_obs, update=True)
+    def new_episode(i: int, first_obs, update: bool = True) -> None:
+        obs[i] = normalize(first_obs, update=update)
         ep[i] = {"obs": [], "actions": [], "logprobs": [], "values": [], "rewards": [],
                  "return": 0.0}
 
@@ -617,10 +619,22 @@ def main() -> None:
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
         signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
     try:
+        full = sum(len(r["rewards"]) for r in rollout) >= args.num_steps
+        saved = ckpt.get("env") if ckpt is not None else None
         for i, env in enumerate(cars):
-            first, _ = env.reset(seed=args.seed + i)
+            if saved is not None and saved[i] is not None:  # the sim: on exactly where it was
+                first = env.unwrapped.restore(saved[i])
+                if full or not ckpt["running"][i]:  # update first; the reset-free reset after it
+                    running[i] = False
+                    continue
+                if not env.unwrapped.episode_steps:  # at an episode's start: as it was saved
+                    new_episode(i, first, update=False)  # (the normaliser has seen this obs)
+                    continue
+                first, _ = env.reset()  # saved part-way (Ctrl-C): that episode is dropped
+            else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
+                first, _ = env.reset(seed=args.seed + i)
             new_episode(i, first)
-        if sum(len(r["rewards"]) for r in rollout) >= args.num_steps:
+        if full:
             running = [False] * args.num_envs  # resumed with a full rollout: update first
         while episode < args.total_episodes:
             active = [i for i in range(args.num_envs) if running[i]]

@@ -478,7 +478,8 @@ def main() -> None:
             "buffer": rb.state_dict(), "episode": episode, "global_step": global_step,
             "num_updates": num_updates, "collisions": collisions,
             "rng": {"python": random.getstate(), "numpy": numpy_rng_state(),
-                    "torch": torch.get_rng_state()}})
+                    "torch": torch.get_rng_state()},
+            "env": env.unwrapped.snapshot()})  # the car where it stands (None: the real car)
 
     # Ctrl-C or SIGTERM: the first one ends the episode here and saves (the loop checks `stop`);
     # a second one raises KeyboardInterrupt at once.
@@ -505,8 +506,12 @@ def main() -> None:
               f"{args.total_episodes * args.env.max_episode_steps}; the smallest run that updates: "
               f"{SMALLEST_RUN}", file=sys.stderr, flush=True)
     try:
-        # a new seed per (re)start: the sim restarts the car at its initial pose with fresh noise
-        obs, _ = env.reset(seed=args.seed + episode)
+        if args.resume and ckpt.get("env") is not None:  # the sim: on exactly where it was
+            obs = env.unwrapped.restore(ckpt["env"])
+            if env.unwrapped.episode_steps:  # saved at the run's end or by Ctrl-C: reset-free reset
+                obs, _ = env.reset()
+        else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
+            obs, _ = env.reset(seed=args.seed + episode)
         while episode < args.total_episodes and stop["why"] is None:
             episode += 1
             # ---- drive one episode: no learning while the car moves ----

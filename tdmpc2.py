@@ -1100,7 +1100,8 @@ def main() -> None:
             "algo": ALGO, "obs_dim": obs_dim, "act_dim": ACT_DIM, "args": dataclasses.asdict(args),
             "agent": agent.state_dict(), "buffer": buffer.state_dict(), "global_step": global_step,
             "episode": episode, "collisions": collisions, "updates": updates,
-            "deadline_misses": misses, "run_name": run_name, "rng": rng_state()})
+            "deadline_misses": misses, "run_name": run_name, "rng": rng_state(),
+            "env": env.unwrapped.snapshot()})  # the car where it stands (None: the real car)
 
     centre, half = action_map(env)
     start, start_step, ep_lengths = time.time(), global_step, []
@@ -1117,7 +1118,12 @@ def main() -> None:
               f"updates: {SMALLEST_RUN}", file=sys.stderr, flush=True)
     stop, hard_stop, device_error = GracefulStop(), False, ""
     try:
-        obs, _ = env.reset(seed=args.seed)
+        if ckpt is not None and ckpt.get("env") is not None:  # the sim: on exactly where it was
+            obs = env.unwrapped.restore(ckpt["env"])
+            if env.unwrapped.episode_steps:  # saved at the run's end or by Ctrl-C: reset-free reset
+                obs, _ = env.reset()
+        else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
+            obs, _ = env.reset(seed=args.seed)
         while episode < args.total_episodes and not stop.requested:
             # --- drive one episode (no learning while the car moves) ---
             ep_obs, ep_act, ep_rew, ep_term = [obs], [], [], []

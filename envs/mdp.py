@@ -67,6 +67,27 @@ SLOW_SPEED = 0.3                 # m/s
 SIGN_DEADBAND = 0.05             # m/s
 
 
+def plain(x):
+    """A numpy scalar as the Python number it holds (exact); anything else as it is."""
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def reading_state(r: Reading) -> dict:
+    """A Reading as plain values (for a checkpoint); reading_from_state inverts it exactly."""
+    scan = np.asarray(r.scan)
+    return {"speed": plain(r.speed), "steering": plain(r.steering),
+            "yaw_rate": plain(r.yaw_rate), "accel_x": plain(r.accel_x),
+            "accel_y": plain(r.accel_y), "scan": scan.tolist(), "scan_dtype": str(scan.dtype),
+            "stamp": plain(r.stamp), "held": r.held}
+
+
+def reading_from_state(d: dict) -> Reading:
+    return Reading(speed=d["speed"], steering=d["steering"], yaw_rate=d["yaw_rate"],
+                   accel_x=d["accel_x"], accel_y=d["accel_y"],
+                   scan=np.asarray(d["scan"], dtype=d["scan_dtype"]), stamp=d["stamp"],
+                   held=d["held"])
+
+
 def downsample_indices(num_beams: int, scan_beams: int = 1081) -> np.ndarray:
     """Uniform downsample of the scan: beams linspace(0, 1080, n) rounded down."""
     return np.linspace(0, scan_beams - 1, num_beams).astype(np.int64)
@@ -144,6 +165,51 @@ class ResetFreeEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return np.concatenate(self.history).astype(np.float32)
 
+    # --- exact resume: what carries from one step to the next, for a checkpoint ---
+    def snapshot(self) -> dict | None:
+        """The env's state as plain Python values (a checkpoint loads it with weights_only):
+        the car, the base policy, the observation history, the episode's counters and the
+        RNGs. None where the car has no state to save (the real car is where it is)."""
+        car = getattr(self.car, "snapshot", None)
+        if not self._started or car is None:
+            return None
+        base = getattr(self.base_policy, "snapshot", None)  # a stateless stand-in has none
+        return {"car": car(), "base": base() if base else None,
+                "history": [h.tolist() for h in self.history],
+                "reading": reading_state(self.reading), "collision": bool(self.collision),
+                "base_action": self.base_action.tolist(),
+                "nonfinite_actions": self.nonfinite_actions,
+                "episode_steps": self.episode_steps, "episode_over": self.episode_over,
+                "episode_path": [tuple(map(plain, p)) for p in self.episode_path],
+                "drive_stats": [plain(x) for x in self._drive_stats],
+                "path": [tuple(map(plain, p)) for p in self.path],
+                "np_random": self.np_random.bit_generator.state}
+
+    def restore(self, state: dict) -> np.ndarray:
+        """Continue exactly where ``snapshot`` left off (in place of the seeded ``reset`` that
+        would put the car back at its initial pose); returns the observation. A state saved
+        part-way through an episode (Ctrl-C) has the car held, as at an episode's end: call
+        ``reset()`` next whenever ``episode_steps > 0``, which drives the reset-free reset."""
+        self.car.restore(state["car"])
+        if state["base"] is not None:
+            self.base_policy.restore(state["base"])
+        self.history = deque((np.asarray(h, dtype=np.float64) for h in state["history"]),
+                             maxlen=self.cfg.history)
+        self.reading = reading_from_state(state["reading"])
+        self.collision = bool(state["collision"])
+        self.base_action = np.asarray(state["base_action"], dtype=np.float64)
+        self.nonfinite_actions = int(state["nonfinite_actions"])
+        self.episode_steps, self.episode_over = int(state["episode_steps"]), state["episode_over"]
+        self.episode_path = [tuple(p) for p in state["episode_path"]]
+        self._drive_stats = list(state["drive_stats"])
+        self.path = deque((tuple(p) for p in state["path"]), maxlen=self.path.maxlen)
+        self.np_random.bit_generator.state = state["np_random"]
+        self._started, self._resetting = True, False
+        if self.episode_steps and not self.episode_over:
+            self.car.hold()  # saved mid-episode: stop as the episode's end would have
+            self.episode_over = True
+        return self._obs()
+
     def _drive(self, command: np.ndarray) -> None:
         self._sent = time.monotonic()
         reading = self.car.step(float(command[0]), float(command[1]))
@@ -201,7 +267,7 @@ class ResetFreeEnv(gym.Env):
             self._resetting = False
             if hasattr(self.base_policy, "recovering"):
                 self.base_policy.recovering = False
-        self.episode_steps = 0
+        self.episode_steps, self.episode_over = 0, False
         self.episode_path = []
         self._drive_stats = [0.0, 0, 0, 0.0]  # speed sum, slow steps, sign changes, last sign
         if self.tick_log is not None:
@@ -248,6 +314,7 @@ class ResetFreeEnv(gym.Env):
             self.episode_path.append(info["pose"])
         self._count_drive(v, float(applied[0]))
         if terminated or truncated:
+            self.episode_over = True
             self.car.hold()
             info["episode_stats"] = self.episode_stats()
             if self.episode_path:  # the driven path (x, y, yaw) of the episode, for figures

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .config import EnvConfig
-from .mdp import Reading
+from .mdp import Reading, reading_from_state, reading_state
 
 CONTROL_DT = 0.02  # s, the paper's control period
 PHYSICS_DT = 0.01  # s, F1TENTH-Gym's integration step (two per control period)
@@ -255,6 +255,27 @@ class SimCar:
 
     def close(self) -> None:
         pass
+
+    def snapshot(self) -> dict:
+        """Everything that carries over from one control period to the next, as plain values
+        (for an exact resume: envs.mdp.ResetFreeEnv.snapshot)."""
+        return {"state": [float(v) for v in self.state], "t": self.t,
+                "contact": bool(self.contact), "steer_buffer": list(self.steer_buffer),
+                "cmd_queue": [tuple(c) for c in self.cmd_queue],
+                "prev_vel": tuple(self._prev_vel),
+                "readings": [reading_state(r) for r in self.readings],
+                "rng": self.rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        self.state = tuple(state["state"])
+        self.t, self.contact = state["t"], state["contact"]
+        self.steer_buffer = deque(state["steer_buffer"], maxlen=2)
+        self.cmd_queue = deque(tuple(c) for c in state["cmd_queue"])
+        self._prev_vel = tuple(state["prev_vel"])
+        self.readings = deque((reading_from_state(r) for r in state["readings"]),
+                              maxlen=self.cfg.obs_delay + 1)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
 
     def place(self, speed: float, steering: float, yaw_rate: float, pending=(),
               servo: float | None = None) -> Reading:

@@ -22,6 +22,28 @@ def lengths(stdout: str) -> list[int]:
                                        re.M)]
 
 
+def episodes(stdout: str) -> list[tuple]:
+    """(episode, return, length, collisions) of each progress line."""
+    return [(int(e), r, int(n), int(c)) for e, r, n, c in re.findall(
+        r"^episode (\d+)/\d+ return (-?[\d.]+) length (\d+) collisions (\d+)", stdout, re.M)]
+
+
+def assert_same_tensors(a, b, where=""):
+    """Two checkpoint entries (nested dicts / lists of tensors and numbers) equal bit for bit."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same_tensors(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_tensors(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    else:
+        assert a == b or (a != a and b != b), where  # NaN equals NaN here
+
+
 def load(path):
     return torch.load(path, weights_only=True)
 
@@ -76,3 +98,23 @@ def interrupt_after(script, cwd, episode, *args):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     return proc, out, err
+
+
+def kill_after_first_checkpoint(script, cwd, *args):
+    """Start a long run and SIGKILL it as soon as its first checkpoint is on disk, as a session
+    end or a lost machine does (no handler runs): the checkpoint's path."""
+    import glob
+    import signal
+    import time
+    env = {**os.environ, "PYTHONPATH": REPO}
+    with open(os.path.join(str(cwd), "killed_run.log"), "w") as log:
+        proc = subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
+                                 "1000", *args], cwd=cwd, env=env, stdout=log,
+                                stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 120
+        while not (found := glob.glob(os.path.join(str(cwd), "runs", "*", "checkpoint.pt"))):
+            assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint"
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    return found[0]

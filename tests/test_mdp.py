@@ -783,3 +783,70 @@ def test_render_draw_frame_edges_rotation_and_pixel_centres():
     rows, cols = np.nonzero(dots)
     j = int(np.floor((-0.5 + 0.10 + 1.0 + half) * scale))
     assert sorted(set(cols.tolist())) == [j - 1, j, j + 1] and len(rows) == 9
+
+
+@pytest.mark.parametrize("gap", [False, True])
+def test_a_restored_env_drives_on_exactly_as_the_one_it_was_saved_from(gap):
+    """snapshot -> torch.save -> torch.load(weights_only) -> restore into a fresh env: the same
+    actions give the same observations, rewards and reset-free resets, bit for bit, with the
+    MPPI base policy, sensor noise, late readings and commands, and the braking pause."""
+    import io
+
+    import torch
+    cfg = EnvConfig()
+    if gap:
+        cfg = EnvConfig(lidar_noise=0.03, imu_noise=0.05, obs_delay=1, action_delay=2,
+                        tyre_model="saturating", pause_brake=True)
+    acts = np.random.default_rng(0).uniform([-1, -0.4], [3, 0.4], (3000, 2))
+
+    def drive(env, k, episodes):
+        log = []
+        while episodes:
+            obs, r, term, trunc, _ = env.step(acts[k % len(acts)])
+            k += 1
+            log.append((obs, r))
+            if term or trunc:
+                episodes -= 1
+                obs, info = env.reset()
+                log.append((obs, info["reset_steps"]))
+        return k, log
+
+    a = envs.make(cfg)
+    a.reset(seed=5)
+    k, _ = drive(a, 0, 3)
+    buf = io.BytesIO()
+    torch.save({"env": a.unwrapped.snapshot()}, buf)
+    buf.seek(0)
+    b = envs.make(cfg)
+    obs_b = b.unwrapped.restore(torch.load(buf, weights_only=True)["env"])
+    assert np.array_equal(obs_b, a.unwrapped._obs())
+    (_, log_a), (_, log_b) = drive(a, k, 4), drive(b, k, 4)
+    assert any(isinstance(r, int) and r > 0 for _, r in log_a)  # a reset drove
+    assert len(log_a) == len(log_b)
+    for (oa, ra), (ob, rb) in zip(log_a, log_b):
+        assert np.array_equal(oa, ob) and ra == rb
+    # a fresh env from the seeded start drives otherwise: the state is what carried over
+    c = envs.make(cfg)
+    c.reset(seed=5)
+    assert not np.array_equal(drive(c, k, 1)[1][0][0], log_a[0][0])
+
+
+def test_a_state_saved_mid_episode_holds_the_car_and_resumes_with_a_reset_free_reset():
+    a = envs.make(EnvConfig(pause_brake=True))
+    a.reset(seed=2)
+    for _ in range(30):
+        _, _, term, trunc, _ = a.step([2.0, 0.0])
+        assert not (term or trunc)
+    saved = a.unwrapped.snapshot()
+    assert saved["episode_steps"] == 30 and not saved["episode_over"]
+    assert saved["car"]["state"][3] > 1.0  # moving
+    b = envs.make(EnvConfig(pause_brake=True))
+    b.unwrapped.restore(saved)
+    assert b.unwrapped.episode_over and b.unwrapped.car.state[3] == 0.0  # held: braked to rest
+    x, y = saved["car"]["state"][:2]
+    _, info = b.reset()  # reset-free: from where it stood, not the initial pose
+    assert math.hypot(info["pose"][0] - x, info["pose"][1] - y) < 1.0
+    assert b.unwrapped.episode_steps == 0
+    # the real car has no state to save: None, and the scripts start it afresh
+    a.unwrapped.car.snapshot = None
+    assert a.unwrapped.snapshot() is None

@@ -16,7 +16,9 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
+from script_runs import (assert_same_tensors, episodes, interrupt_after,  # noqa: E402
+                         kill_after_first_checkpoint, lengths, load, run_script, scalars,
+                         software_steps, train)
 import envs  # noqa: E402
 import ppo  # noqa: E402
 
@@ -99,6 +101,46 @@ def test_action_mapping_covers_the_env_box():
         np.testing.assert_allclose(h, [2.0, 0.4189], atol=1e-6)
         np.testing.assert_allclose(c - h, env.action_space.low, atol=1e-6)
         np.testing.assert_allclose(c + h, env.action_space.high, atol=1e-6)
+
+
+def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tmp_path):
+    """2 episodes (their rollout full, the update still owed) and a resume to 4 give the
+    4-episode run bit for bit: the checkpoint carries the car, the base policy and the env's
+    RNGs, and the resumed first observation is not fed to the normaliser twice."""
+    _, run_dir, out = trained
+    p = run(tmp_path, "--total-episodes", "2", *TINY)
+    assert p.returncode == 0, p.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    first = load(path)
+    assert first["updates"] == 0 and sum(len(e["rewards"]) for e in first["rollout"]) >= 30
+    p2 = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p2.returncode == 0, p2.stderr
+    assert episodes(p.stdout) + episodes(p2.stdout) == episodes(out)
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    for k in ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env", "running",
+              "global_step", "updates", "rng"):
+        assert_same_tensors(a[k], b[k], k)
+
+
+def test_a_killed_sim_run_resumes_exactly_at_the_start_of_its_next_episode(tmp_path):
+    """SIGKILL after the first checkpoint (a car reset and waiting at the start of episode 2,
+    the rollout not full) and a resume give the uninterrupted run's episodes and normalisers
+    bit for bit: the resumed first observation is not fed to the normaliser again."""
+    args = ["--total-episodes", "3", *TINY, "--num-steps", "100000"]
+    (tmp_path / "whole").mkdir()
+    whole = run(tmp_path / "whole", *args)
+    assert whole.returncode == 0, whole.stderr
+    (tmp_path / "killed").mkdir()
+    path = kill_after_first_checkpoint("ppo.py", tmp_path / "killed", *args[2:])
+    ck = load(path)
+    assert ck["running"] == [True] and ck["env"][0]["episode_steps"] == 0 and ck["episode"] < 3
+    p = run(tmp_path / "killed", "--resume", path, "--total-episodes", "3")
+    assert p.returncode == 0, p.stderr
+    assert episodes(p.stdout) == episodes(whole.stdout)[ck["episode"]:]
+    (other,) = glob.glob(str(tmp_path / "whole" / "runs" / "*" / "checkpoint.pt"))
+    a, b = load(path), load(other)
+    for k in ("agent", "obs_rms", "return_rms", "rollout", "env", "global_step", "rng"):
+        assert_same_tensors(a[k], b[k], k)
 
 
 def test_resume_continues_counters_rollout_and_normalisers(tmp_path):

@@ -15,7 +15,8 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
+from script_runs import (assert_same_tensors, episodes, interrupt_after, lengths, load,  # noqa: E402
+                         run_script, scalars, software_steps, train)
 import envs  # noqa: E402
 import sac  # noqa: E402
 
@@ -178,6 +179,24 @@ def test_resume_continues_counters_and_buffer(tmp_path):
     p3 = run(tmp_path, "--resume", path, "--total-episodes", "4")
     assert p3.returncode != 0 and p3.stderr.strip().startswith("error:")
     assert "already holds 4 episodes; raise --total-episodes to continue" in p3.stderr
+
+
+def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tmp_path):
+    """The checkpoint carries the car, the base policy and the env's RNGs: 2 episodes and a
+    resume to 4 give the 4-episode run bit for bit (a resume used to restart the car at its
+    initial pose, so the runs parted at episode 3)."""
+    _, run_dir, out = trained
+    p = run(tmp_path, "--total-episodes", "2", *TINY)
+    assert p.returncode == 0, p.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    assert load(path)["env"]["car"]["state"] != [0.0, -1.5, 0, 0, 0, 0, 0]
+    p2 = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p2.returncode == 0, p2.stderr
+    assert episodes(p.stdout) + episodes(p2.stdout) == episodes(out)
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    for k in ("actor", "qf1", "qf2", "qf1_target", "qf2_target", "log_alpha", "buffer", "env",
+              "q_optimizer", "actor_optimizer", "a_optimizer", "global_step", "num_updates"):
+        assert_same_tensors(a[k], b[k], k)
 
 
 def test_hard_target_update_copies_the_critics(tmp_path):

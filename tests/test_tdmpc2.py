@@ -20,7 +20,9 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import interrupt_after, lengths, load, run_script, scalars, software_steps, train  # noqa: E402,E501
+from script_runs import (assert_same_tensors, episodes, interrupt_after,  # noqa: E402
+                         kill_after_first_checkpoint, lengths, load, run_script, scalars,
+                         software_steps, train)
 import tdmpc2  # noqa: E402
 
 torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
@@ -636,6 +638,23 @@ def test_training_updates_between_episodes(trained):
                 "losses/value_loss", "losses/termination_loss", "losses/pi_loss"):
         assert scalars(run_dir, tag), tag
     assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4
+
+
+def test_a_killed_sim_run_resumes_exactly_as_if_never_stopped(trained, tmp_path):
+    """SIGKILL after the first checkpoint (as a session's end does) and a resume to 4 episodes
+    give the 4-episode run bit for bit, its updates included: the checkpoint carries the car,
+    the base policy and the env's RNGs (a resume used to restart the car at its initial pose)."""
+    _, run_dir, out = trained
+    path = kill_after_first_checkpoint("tdmpc2.py", tmp_path, *TINY)
+    k = load(path)["episode"]
+    assert k < 4 and load(path)["env"]["episode_steps"] == 0  # waiting at an episode's start
+    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p.returncode == 0, p.stderr
+    assert episodes(p.stdout) == episodes(out)[k:]
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    assert a["updates"] > 0
+    for key in ("agent", "buffer", "env", "global_step", "updates", "rng"):
+        assert_same_tensors(a[key], b[key], key)
 
 
 def test_resume_continues_counters_and_buffer(trained, tmp_path):
