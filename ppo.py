@@ -618,6 +618,8 @@ def main() -> None:
     in_update, interrupted, lost = False, False, ""
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
         signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started in the background by a
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # script: kill -INT still saves
     try:
         full = sum(len(r["rewards"]) for r in rollout) >= args.num_steps
         saved = ckpt.get("env") if ckpt is not None else None

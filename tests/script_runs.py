@@ -84,14 +84,17 @@ def train(run, cwd, *args):
     return run_dir, p.stdout
 
 
-def interrupt_after(script, cwd, episode, *args):
+def interrupt_after(script, cwd, episode, *args, sigint_ignored=False):
     """Start a long run, send SIGINT once episode ``episode`` is printed, wait for the exit:
-    (the process, the rest of its stdout, its stderr)."""
+    (the process, the rest of its stdout, its stderr). ``sigint_ignored``: start it as a shell
+    script starts a command with ``&`` (SIGINT ignored, which Python then leaves so)."""
     import signal
     env = {**os.environ, "PYTHONPATH": REPO}
     proc = subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
                              "1000", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=((lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                                        if sigint_ignored else None))
     for line in proc.stdout:
         if line.startswith(f"episode {episode}/"):
             break

@@ -212,8 +212,11 @@ def test_residual_with_two_cars(tmp_path):
     assert ck["global_step"] >= sum(lengths(p.stdout))  # the unfinished episode is dropped
 
 
-def test_ctrl_c_saves_and_stops(tmp_path):
-    proc, _, err = interrupt_after("ppo.py", tmp_path, 2, *TINY)
+@pytest.mark.parametrize("sigint_ignored", [False, True])
+def test_ctrl_c_saves_and_stops(tmp_path, sigint_ignored):
+    """Also when started in the background by a script (SIGINT ignored), as sac.py and
+    tdmpc2.py, which install their own handlers, are."""
+    proc, _, err = interrupt_after("ppo.py", tmp_path, 2, *TINY, sigint_ignored=sigint_ignored)
     assert proc.returncode == 130
     assert "interrupted" in err and "--resume" in err
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
