@@ -51,7 +51,8 @@ SENSORS = (vesc.GET_VALUES, vesc.GET_IMU_DATA)
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM arrived: handled like Ctrl-C (save, stop the car, exit)."""
+    """SIGTERM (or a SIGINT the process would have ignored) arrived: handled like Ctrl-C
+    (save, stop the car, exit)."""
 
 
 class RealCar:
@@ -72,7 +73,7 @@ class RealCar:
         self._wake = threading.Event()
         self._stop_watchdog = threading.Event()
         self._watchdog: threading.Thread | None = None
-        self._old_sigterm = None
+        self._old_sigterm = self._old_sigint = None
         self._t0 = time.monotonic()
         self._tick = self._t0
         self._steering = 0.0
@@ -143,13 +144,17 @@ class RealCar:
         if threading.current_thread() is threading.main_thread():
             if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
                 self._old_sigterm = signal.signal(signal.SIGTERM, self._on_sigterm)
+            if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started with & by a
+                # script, which ignores SIGINT (and Python keeps it so): kill -INT still stops
+                self._old_sigint = signal.signal(signal.SIGINT, self._on_sigterm)
 
     def _on_sigterm(self, signum, frame):
         # no I/O and no locks in a signal handler (the main thread may hold them): mark the
         # command stale so that the watchdog thread brakes at its next check, then unwind
         self._holding = True
         self._last_cmd = -math.inf
-        raise Terminated("SIGTERM received: stopping the car")
+        name = "SIGTERM" if signum == signal.SIGTERM else "SIGINT"
+        raise Terminated(f"{name} received: stopping the car")
 
     # --- the Car interface ---
     def start(self, seed: int | None = None) -> Reading:
@@ -511,13 +516,15 @@ class RealCar:
         if self.gamepad is not None:
             self.gamepad.close()
         atexit.unregister(self.close)
-        if self._old_sigterm is not None:
+        for signum, old in ((signal.SIGTERM, self._old_sigterm), (signal.SIGINT, self._old_sigint)):
+            if old is None:
+                continue
             try:
-                if signal.getsignal(signal.SIGTERM) == self._on_sigterm:  # still ours
-                    signal.signal(signal.SIGTERM, self._old_sigterm)
+                if signal.getsignal(signum) == self._on_sigterm:  # still ours
+                    signal.signal(signum, old)
             except ValueError:  # not in the main thread
                 pass
-            self._old_sigterm = None
+        self._old_sigterm = self._old_sigint = None
         self.connected = False
         self._closed = True
 

@@ -376,8 +376,10 @@ DRIVER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("how", ["sigterm", "sigint", "raise"])
+@pytest.mark.parametrize("how", ["sigterm", "sigint", "sigint-ignored", "raise"])
 def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
+    """sigint-ignored: the driver started as a script starts a command with & (SIGINT
+    ignored): the car still stops on it."""
     emu = Emulators()
     emu.gamepad.press(DEADMAN)
     try:
@@ -386,7 +388,10 @@ def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
         proc = subprocess.Popen([sys.executable, str(script), emu.vesc.port, str(emu.ust.port),
                                  how, emu.gamepad.port], cwd=tmp_path,
                                 env={**os.environ, "PYTHONPATH": ROOT},
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(
+                                    signal.SIGINT, signal.SIG_IGN if how == "sigint-ignored"
+                                    else signal.SIG_DFL))
         assert proc.stdout.readline().strip() == "driving"
         time.sleep(0.4)
         moving = emu.car.speed
@@ -399,7 +404,7 @@ def test_signals_and_an_unhandled_exception_stop_the_car(how, tmp_path):
         assert brakes, err
         if how != "raise":
             assert "interrupted" in out and proc.returncode == 0, err
-            assert how == "sigint" or "SIGTERM received" in out
+            assert how == "sigint" or f"{how.split('-')[0].upper()} received" in out
             print(f"{how}: first brake {1e3 * (brakes[0] - t):.0f} ms after the signal")
             assert brakes[0] - t < 2 * PERIOD
         else:
