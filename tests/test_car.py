@@ -236,11 +236,11 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
         msg = str(err)
         if fault == "stall_lidar":  # its age and limit in ms
             age = re.fullmatch(r"stale LiDAR scan: the newest is (\d+) ms old \(limit 100 ms\)", msg)
-            assert age and 100 < int(age.group(1)) < 1000, msg
+            assert age and 100 <= int(age.group(1)) < 1000, msg  # over 100 ms, rounded
         if fault == "mute_vesc":
             age = re.fullmatch(r"no fresh VESC values \(GET_VALUES\) from the VESC on \S+ for "
                                r"(\d+) ms", msg)
-            assert age and 100 < int(age.group(1)) < 1000, msg
+            assert age and 100 <= int(age.group(1)) < 1000, msg  # over 100 ms, rounded
         if fault == "kill_lidar":  # the reader's reconnects failed: a lost device, not a stale
             # scan (the client reports it at once, well before the scan would go stale)
             assert re.fullmatch(rf"LiDAR at 127\.0\.0\.1:{emu.ust.port} lost \(.*"
@@ -248,7 +248,7 @@ def test_bad_data_or_a_lost_lidar_stops_the_car_with_a_clear_error(fault, kind, 
         if fault == "mute_imu":
             age = re.fullmatch(r"no fresh IMU data \(dead IMU\?\) from the VESC on \S+ for "
                                r"(\d+) ms", msg)
-            assert age and 100 < int(age.group(1)) < 1000, msg
+            assert age and 100 <= int(age.group(1)) < 1000, msg  # over 100 ms, rounded
         if fault == "nan_imu":  # acc_x and gyro_z were NaN: the sample as the VESC sent it
             assert re.fullmatch(r"dead IMU: non-finite IMU data \(nan, \S+, \S+, \S+, \S+, "
                                 r"nan\)", msg), msg
