@@ -205,6 +205,9 @@ class ResetFreeEnv(gym.Env):
         self.path = deque((tuple(p) for p in state["path"]), maxlen=self.path.maxlen)
         self.np_random.bit_generator.state = state["np_random"]
         self._started, self._resetting = True, False
+        if self.tick_log is not None:  # this part's log starts where the saved run stood
+            self.tick_log.event("restored", {"episode_steps": self.episode_steps,
+                                             "pose": self.car.info().get("pose")})
         if self.episode_steps and not self.episode_over:
             self.car.hold()  # saved mid-episode: stop as the episode's end would have
             self.episode_over = True

@@ -110,7 +110,8 @@ TICK = ("rfr_msgs/msg/Tick", _msgdef(
     "int8 deadman             # -1 the car reports no deadman, 0 released, 1 held\n"
     "bool takeover            # a human drives (false where the car reports none)\n", *_HDR_DEPS))
 EVENT = ("rfr_msgs/msg/Event", _msgdef(
-    "# A marker of the run: log_start, episode_start, episode_end, close.\n"
+    "# A marker of the run: log_start, restored (a resumed run's env, as it was saved),\n"
+    "# episode_start, episode_end, close.\n"
     "std_msgs/Header header\n"
     "uint64 tick     # the tick it belongs to\n"
     "uint32 episode\n"

@@ -273,6 +273,28 @@ def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_chunk(tmp_path):
     assert summary.statistics.message_count == copied and summary.chunk_indexes
 
 
+def test_a_restored_env_marks_where_its_log_starts(tmp_path):
+    """An exact resume (the sim) does not reset: the new file's first marker after log_start
+    says where the saved run stood, and its ticks go on from there."""
+    env = envs.make(EnvConfig(lidar_noise=0.0), base=BackOut())
+    env.reset(seed=1)
+    for _ in range(3):
+        env.step(np.array([1.0, 0.0]))
+    saved = env.unwrapped.snapshot()
+    env2 = envs.make(EnvConfig(lidar_noise=0.0), base=BackOut())
+    log = envs.log_ticks(env2, str(tmp_path))
+    env2.unwrapped.restore(saved)
+    env2.reset()  # saved mid-episode: a reset-free reset first
+    env2.step(np.array([1.0, 0.0]))
+    env2.close()
+    kinds = [(e[2], e[3]) for e in ticklog.read_log(log.path).events]
+    assert [k for k, _ in kinds][:2] == ["log_start", "restored"]
+    restored = kinds[1][1]
+    assert restored["episode_steps"] == 3
+    assert restored["pose"] == pytest.approx(list(saved["car"]["state"][:2]) + [saved["car"]["state"][4]])
+    assert len(ticklog.read_log(log.path)) == 2  # the reset's resume reading and one step
+
+
 def test_a_resume_starts_a_new_file_and_the_old_one_stays(tmp_path):
     paths, sizes = [], []
     for k in range(2):
