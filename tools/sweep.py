@@ -9,7 +9,8 @@ Every run gets its own folder OUT/{method}__s{seed} (the script runs there, so i
 folder is OUT/{method}__s{seed}/runs/{run_name}); stdout/stderr go to log.txt after the command
 line, and a finished run writes done.json (command, seconds, return code). A run with done.json,
 or whose checkpoint / paths already reach the budget, is not redone; an interrupted learner
-continues with --resume. Both launchers share that decision (status, run_one): --launcher local
+continues with --resume (in the sim exactly as if it had never stopped: the checkpoint holds
+the car and the env too). Both launchers share that decision (status, run_one): --launcher local
 runs it in a process pool here, --launcher slurm submits one submitit job per run that calls the
 same run_one on a node (and again after a preemption or timeout: submitit requeues the job).
 A run folder is locked while its run goes (OUT/{method}__s{seed}/.running), so a second sweep
