@@ -632,7 +632,8 @@ def main() -> None:
                 if not env.unwrapped.episode_steps:  # at an episode's start: as it was saved
                     new_episode(i, first, update=False)  # (the normaliser has seen this obs)
                     continue
-                first, _ = env.reset()  # saved part-way (Ctrl-C): that episode is dropped
+                # its episode over (the run's end) or cut short (Ctrl-C: dropped): reset-free
+                first, _ = env.reset()
             else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
                 first, _ = env.reset(seed=args.seed + i)
             new_episode(i, first)
