@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+import envs  # noqa: E402
+
 TINY = "--env.max-episode-steps 12"
 
 
@@ -158,10 +161,13 @@ def test_plot_from_real_runs(swept):
     table = (figs / "sweep_sim_table.md").read_text()
     row = next(l for l in table.splitlines() if l.startswith("| mppi |"))
     assert f"{ret:.1f} ± 0.0" in row
-    # method, seeds, episodes, return, collisions, stuck, longest reset, minutes
-    assert row.count("|") == 9
+    # method, seeds, episodes, return, collisions, stuck, longest reset, minutes, commit
+    assert row.count("|") == 10
     longest = max(e.value for e in acc.Scalars("charts/reset_steps"))
     assert row.split("|")[7].strip() == str(int(longest))
+    # the code that ran it, from its software text: this checkout's HEAD ("+": modified)
+    head, dirty = envs.git_commit()
+    assert row.split("|")[9].strip() == head[:7] + ("+" if dirty else "")
     assert any(l.startswith("| ppo | 1 | ") for l in table.splitlines())
 
 

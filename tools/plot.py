@@ -19,6 +19,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import sys
 import warnings
 from dataclasses import dataclass, field
@@ -51,13 +52,22 @@ class Run:
     lengths: np.ndarray = field(default_factory=lambda: np.zeros(0))
     # driven steps (episodes and the resets between them) before each episode starts
     driven_before: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # the code each part of the run ran (its software texts): short commit, "+" if modified
+    commits: list[str] = field(default_factory=list)
 
 
-def scalars(folder: str) -> dict[str, list]:
-    """All scalar series of one TensorBoard folder, via tensorboard's own EventAccumulator."""
+def accumulate(folder: str):
+    """One TensorBoard folder read whole (every scalar and text), with tensorboard's own
+    EventAccumulator."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(folder, size_guidance={"scalars": 0})
+    acc = EventAccumulator(folder, size_guidance={"scalars": 0, "tensors": 0})
     acc.Reload()
+    return acc
+
+
+def scalars(folder: str, acc=None) -> dict[str, list]:
+    """All scalar series of one TensorBoard folder (or of its accumulator ``acc``)."""
+    acc = acc or accumulate(folder)
     return {tag: acc.Scalars(tag) for tag in acc.Tags()["scalars"]}
 
 
@@ -72,7 +82,8 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
               if os.path.isdir(d) and not d.endswith("_eval")]
         if not tb:
             continue
-        s = scalars(tb[-1])
+        acc = accumulate(tb[-1])
+        s = scalars(tb[-1], acc)
         ret = s.get("charts/episodic_return", [])
         if not ret:
             continue
@@ -99,8 +110,24 @@ def load_sweep(sweep: str, partial: bool = False) -> list[Run]:
                         [d for d in sorted(glob.glob(
                             os.path.join(sweep, key, "runs", "*_eval"))) if os.path.isdir(d)],
                         driven_before=driven_before(steps, per_ep["lengths"], resets),
-                        **per_ep))
+                        commits=run_commits(acc), **per_ep))
     return runs
+
+
+def run_commits(acc) -> list[str]:
+    """The commit each part of a run ran, from its software texts (envs.software_table, one
+    per attempt) in the accumulator ``acc``, in order and without repeats: 7 hex digits, "+"
+    where tracked files differed from it, "unknown" outside a checkout; empty for a run
+    logged before the texts existed."""
+    tag = "software/text_summary"
+    out: list[str] = []
+    for e in acc.Tensors(tag) if tag in acc.Tags()["tensors"] else []:
+        m = re.search(r"^\|commit\|([^|]*)\|", e.tensor_proto.string_val[0].decode(), re.M)
+        c = "unknown" if m is None or m.group(1).startswith("unknown") else \
+            m.group(1)[:7] + ("+" if "uncommitted" in m.group(1) else "")
+        if c not in out:
+            out.append(c)
+    return out
 
 
 def event_seconds(folder: str) -> float:
@@ -140,8 +167,8 @@ def table(runs: list[Run], title: str) -> str:
     rows = [f"### {title}", "",
             f"| method | seeds | episodes | return, last {LAST} episodes (mean ± std over seeds) "
             f"| collisions (mean over seeds) | stuck resets (sum) | longest reset, steps "
-            f"| wall-clock per run, min |",
-            "|---|---|---|---|---|---|---|---|"]
+            f"| wall-clock per run, min | commit |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for m, rs in by_method(runs).items():
         last = [r.returns[-LAST:].mean() for r in rs]
         eps = sorted({len(r.returns) for r in rs})
@@ -150,7 +177,8 @@ def table(runs: list[Run], title: str) -> str:
                     f"{np.mean([r.collisions for r in rs]):.1f} | "
                     f"{sum(r.stuck_resets for r in rs)} | "
                     f"{max(r.longest_reset for r in rs)} | "
-                    f"{np.mean([r.seconds for r in rs]) / 60:.1f} |")
+                    f"{np.mean([r.seconds for r in rs]) / 60:.1f} | "
+                    f"{', '.join(dict.fromkeys(c for r in rs for c in r.commits)) or '-'} |")
     return "\n".join(rows) + "\n"
 
 
