@@ -123,18 +123,19 @@ def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tm
 
 
 def test_a_killed_sim_run_resumes_exactly_at_the_start_of_its_next_episode(tmp_path):
-    """SIGKILL after the first checkpoint (a car reset and waiting at the start of episode 2,
-    the rollout not full) and a resume give the uninterrupted run's episodes and normalisers
-    bit for bit: the resumed first observation is not fed to the normaliser again."""
-    args = ["--total-episodes", "3", *TINY, "--num-steps", "100000"]
-    (tmp_path / "whole").mkdir()
-    whole = run(tmp_path / "whole", *args)
-    assert whole.returncode == 0, whole.stderr
+    """SIGKILL after the first checkpoint (a car reset and waiting at the start of its next
+    episode, the rollout not full) and a resume give the uninterrupted run's episodes and
+    normalisers bit for bit: the resumed first observation is not fed to the normaliser again."""
+    args = [*TINY, "--num-steps", "100000"]
     (tmp_path / "killed").mkdir()
-    path = kill_after_first_checkpoint("ppo.py", tmp_path / "killed", *args[2:])
+    path = kill_after_first_checkpoint("ppo.py", tmp_path / "killed", *args)
     ck = load(path)
-    assert ck["running"] == [True] and ck["env"][0]["episode_steps"] == 0 and ck["episode"] < 3
-    p = run(tmp_path / "killed", "--resume", path, "--total-episodes", "3")
+    assert ck["running"] == [True] and ck["env"][0]["episode_steps"] == 0
+    n = str(ck["episode"] + 2)  # wherever the kill landed (a loaded machine may be late)
+    (tmp_path / "whole").mkdir()
+    whole = run(tmp_path / "whole", "--total-episodes", n, *args)
+    assert whole.returncode == 0, whole.stderr
+    p = run(tmp_path / "killed", "--resume", path, "--total-episodes", n)
     assert p.returncode == 0, p.stderr
     assert episodes(p.stdout) == episodes(whole.stdout)[ck["episode"]:]
     (other,) = glob.glob(str(tmp_path / "whole" / "runs" / "*" / "checkpoint.pt"))

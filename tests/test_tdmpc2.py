@@ -640,18 +640,25 @@ def test_training_updates_between_episodes(trained):
     assert len(glob.glob(os.path.join(run_dir, "paths", "episode_*.npy"))) == 4
 
 
-def test_a_killed_sim_run_resumes_exactly_as_if_never_stopped(trained, tmp_path):
-    """SIGKILL after the first checkpoint (as a session's end does) and a resume to 4 episodes
-    give the 4-episode run bit for bit, its updates included: the checkpoint carries the car,
-    the base policy and the env's RNGs (a resume used to restart the car at its initial pose)."""
-    _, run_dir, out = trained
-    path = kill_after_first_checkpoint("tdmpc2.py", tmp_path, *TINY)
+def test_a_killed_sim_run_resumes_exactly_as_if_never_stopped(tmp_path):
+    """SIGKILL after the first checkpoint (as a session's end does) and a resume to k + 2
+    episodes give the uninterrupted (k + 2)-episode run bit for bit, its updates included: the
+    checkpoint carries the car, the base policy and the env's RNGs (a resume used to restart
+    the car at its initial pose). k is whatever episode the kill landed after (a loaded
+    machine may be late)."""
+    (tmp_path / "killed").mkdir()
+    (tmp_path / "whole").mkdir()
+    path = kill_after_first_checkpoint("tdmpc2.py", tmp_path / "killed", *TINY)
     k = load(path)["episode"]
-    assert k < 4 and load(path)["env"]["episode_steps"] == 0  # waiting at an episode's start
-    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert k >= 1 and load(path)["env"]["episode_steps"] == 0  # waiting at an episode's start
+    n = str(k + 2)
+    whole = run(tmp_path / "whole", "--total-episodes", n, *TINY)
+    assert whole.returncode == 0, whole.stderr
+    p = run(tmp_path / "killed", "--resume", path, "--total-episodes", n)
     assert p.returncode == 0, p.stderr
-    assert episodes(p.stdout) == episodes(out)[k:]
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    assert episodes(p.stdout) == episodes(whole.stdout)[k:]
+    (other,) = glob.glob(str(tmp_path / "whole" / "runs" / "*" / "checkpoint.pt"))
+    a, b = load(path), load(other)
     assert a["updates"] > 0
     for key in ("agent", "buffer", "env", "global_step", "updates", "rng"):
         assert_same_tensors(a[key], b[key], key)
