@@ -84,17 +84,22 @@ def train(run, cwd, *args):
     return run_dir, p.stdout
 
 
+def start_long_run(script, cwd, *args, **popen):
+    """The script in a subprocess with a budget it will not reach (1000 episodes)."""
+    return subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
+                             "1000", *args], cwd=cwd, env={**os.environ, "PYTHONPATH": REPO},
+                            **popen)
+
+
 def interrupt_after(script, cwd, episode, *args, sigint_ignored=False):
     """Start a long run, send SIGINT once episode ``episode`` is printed, wait for the exit:
     (the process, the rest of its stdout, its stderr). ``sigint_ignored``: start it as a shell
     script starts a command with ``&`` (SIGINT ignored, which Python then leaves so)."""
     import signal
-    env = {**os.environ, "PYTHONPATH": REPO}
-    proc = subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
-                             "1000", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=((lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-                                        if sigint_ignored else None))
+    proc = start_long_run(script, cwd, *args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True,
+                          preexec_fn=((lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                                      if sigint_ignored else None))
     for line in proc.stdout:
         if line.startswith(f"episode {episode}/"):
             break
@@ -109,11 +114,8 @@ def kill_after_first_checkpoint(script, cwd, *args):
     import glob
     import signal
     import time
-    env = {**os.environ, "PYTHONPATH": REPO}
     with open(os.path.join(str(cwd), "killed_run.log"), "w") as log:
-        proc = subprocess.Popen([sys.executable, os.path.join(REPO, script), "--total-episodes",
-                                 "1000", *args], cwd=cwd, env=env, stdout=log,
-                                stderr=subprocess.STDOUT)
+        proc = start_long_run(script, cwd, *args, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 120
         while not (found := glob.glob(os.path.join(str(cwd), "runs", "*", "checkpoint.pt"))):
             assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint"
