@@ -541,6 +541,8 @@ def main() -> None:
             collisions += int(terminated)
             if "episode_path" in info:
                 np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
+            drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth (the reset
+            # below starts the next episode's count, so read it now)
 
             # ---- learn while paused: one update per env step after the warm-up (UTD 1) ----
             # (the episode that crosses learning_starts gets its steps beyond it; updates owed by
@@ -602,7 +604,6 @@ def main() -> None:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_len, global_step)
             writer.add_scalar("charts/collisions", collisions, global_step)
-            drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth
             writer.add_scalar("charts/mean_speed", drive["mean_speed"], global_step)
             writer.add_scalar("charts/slow_share", drive["slow_share"], global_step)
             writer.add_scalar("charts/speed_sign_changes", drive["speed_sign_changes"], global_step)

@@ -123,3 +123,34 @@ def kill_after_first_checkpoint(script, cwd, *args):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
     return found[0]
+
+
+def assert_driving_logged_as_driven(run_dir):
+    """The per-episode driving measures a script logs (charts/mean_speed, slow_share and
+    speed_sign_changes, Sec. IV-D's failure modes) equal the ones recomputed here from the same
+    run's tick log (--log-ticks): the measured speed and the applied speed command of each
+    episode's learner ticks, nothing of the reset driving. Returns the number of episodes."""
+    import numpy as np
+
+    from envs.mdp import SIGN_DEADBAND, SLOW_SPEED
+    from envs.ticklog import PHASES, read_log
+    log = read_log(os.path.join(run_dir, "ticks-000.mcap"))
+    learner = np.flatnonzero(log.phase == PHASES.index("learner"))
+    starts = [i for i, j in enumerate(learner) if log.episode_step[j] == 1]
+    want = {"mean_speed": [], "slow_share": [], "speed_sign_changes": []}
+    for a, b in zip(starts, starts[1:] + [len(learner)]):
+        ticks = learner[a:b]
+        assert list(log.episode_step[ticks]) == list(range(1, len(ticks) + 1))
+        v = log.speed[ticks]
+        want["mean_speed"].append(v.mean())
+        want["slow_share"].append(np.mean(np.abs(v) < SLOW_SPEED))
+        flips, last = 0, 0.0
+        for c in log.applied[ticks, 0]:
+            if abs(c) >= SIGN_DEADBAND:
+                flips += last != 0.0 and np.sign(c) != last
+                last = np.sign(c)
+        want["speed_sign_changes"].append(flips)
+    for name, values in want.items():
+        got = [v for _, v in scalars(run_dir, f"charts/{name}")]
+        np.testing.assert_allclose(got, values, rtol=1e-5, atol=1e-6, err_msg=name)
+    return len(starts)

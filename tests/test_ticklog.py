@@ -333,6 +333,32 @@ def test_mppi_log_ticks_records_every_step(tmp_path):
     assert (run.phase == ticklog.PHASES.index("learner")).sum() == 30
 
 
+SCRIPT_RUNS = {  # tiny runs of 4 episodes, each with learner updates (or none: mppi)
+    "sac.py": ["--learning-starts", "30", "--batch-size", "16", "--hidden-dim", "32",
+               "--threads", "1"],
+    "ppo.py": ["--num-steps", "30", "--minibatch-size", "16", "--threads", "1"],
+    "tdmpc2.py": ["--model-size", "1", "--enc-dim", "32", "--mlp-dim", "32", "--latent-dim",
+                  "16", "--num-samples", "32", "--num-elites", "8", "--num-pi-trajs", "4",
+                  "--batch-size", "16", "--seed-steps", "30", "--threads", "1"],
+    "mppi.py": ["--num-samples", "64", "--env.base-samples", "64"],
+}
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPT_RUNS))
+def test_each_script_logs_the_driving_measures_of_the_episode_it_drove(tmp_path, script):
+    """charts/mean_speed, slow_share and speed_sign_changes (the table of the paper's real-world
+    failure modes) per episode, against the same run's tick log: a script that reads them after
+    the reset-free reset has started the next episode's count logs zeros (sac.py did)."""
+    from script_runs import assert_driving_logged_as_driven
+    p = subprocess.run([sys.executable, os.path.join(REPO, script), "--log-ticks",
+                        "--total-episodes", "4", "--env.max-episode-steps", "20",
+                        *SCRIPT_RUNS[script]], cwd=tmp_path, env={**os.environ, "PYTHONPATH": REPO},
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
+    assert assert_driving_logged_as_driven(run_dir) == 4
+
+
 def test_a_failing_disk_stops_the_log_with_one_warning_and_the_run_goes_on(tmp_path, capsys):
     env = envs.make(EnvConfig(lidar_noise=0.0), base=BackOut())
     log = envs.log_ticks(env, str(tmp_path))
