@@ -1,5 +1,6 @@
 """Helpers shared by the end-to-end tests of the algorithm scripts (test_ppo, test_sac,
 test_tdmpc2): run a script in a subprocess, read its progress lines, checkpoints and logs."""
+import glob
 import os
 import re
 import subprocess
@@ -77,7 +78,6 @@ def software_steps(run_dir) -> list[int]:
 
 def train(run, cwd, *args):
     """A finished training run: (its run folder, its stdout)."""
-    import glob
     p = run(cwd, *args)
     assert p.returncode == 0, p.stderr
     (run_dir,) = glob.glob(os.path.join(str(cwd), "runs", "*"))
@@ -111,7 +111,6 @@ def interrupt_after(script, cwd, episode, *args, sigint_ignored=False):
 def kill_after_first_checkpoint(script, cwd, *args):
     """Start a long run and SIGKILL it as soon as its first checkpoint is on disk, as a session
     end or a lost machine does (no handler runs): the checkpoint's path."""
-    import glob
     import signal
     import time
     with open(os.path.join(str(cwd), "killed_run.log"), "w") as log:
@@ -128,29 +127,37 @@ def kill_after_first_checkpoint(script, cwd, *args):
 def assert_driving_logged_as_driven(run_dir):
     """The per-episode driving measures a script logs (charts/mean_speed, slow_share and
     speed_sign_changes, Sec. IV-D's failure modes) equal the ones recomputed here from the same
-    run's tick log (--log-ticks): the measured speed and the applied speed command of each
-    episode's learner ticks, nothing of the reset driving. Returns the number of episodes."""
+    run's tick logs (--log-ticks; one per car): the measured speed and the applied speed command
+    of each finished episode's learner ticks, nothing of the reset driving. With several cars
+    (PPO's --num-envs) the episodes interleave, so they are compared as a set. Returns the
+    number of episodes."""
     import numpy as np
 
     from envs.mdp import SIGN_DEADBAND, SLOW_SPEED
     from envs.ticklog import PHASES, read_log
-    log = read_log(os.path.join(run_dir, "ticks-000.mcap"))
-    learner = np.flatnonzero(log.phase == PHASES.index("learner"))
-    starts = [i for i, j in enumerate(learner) if log.episode_step[j] == 1]
-    want = {"mean_speed": [], "slow_share": [], "speed_sign_changes": []}
-    for a, b in zip(starts, starts[1:] + [len(learner)]):
-        ticks = learner[a:b]
-        assert list(log.episode_step[ticks]) == list(range(1, len(ticks) + 1))
-        v = log.speed[ticks]
-        want["mean_speed"].append(v.mean())
-        want["slow_share"].append(np.mean(np.abs(v) < SLOW_SPEED))
-        flips, last = 0, 0.0
-        for c in log.applied[ticks, 0]:
-            if abs(c) >= SIGN_DEADBAND:
-                flips += last != 0.0 and np.sign(c) != last
-                last = np.sign(c)
-        want["speed_sign_changes"].append(flips)
-    for name, values in want.items():
-        got = [v for _, v in scalars(run_dir, f"charts/{name}")]
-        np.testing.assert_allclose(got, values, rtol=1e-5, atol=1e-6, err_msg=name)
-    return len(starts)
+    want = []  # (mean speed, slow share, sign changes) per finished episode
+    logs = sorted(glob.glob(os.path.join(run_dir, "ticks-*000.mcap")))
+    assert logs, run_dir
+    for path in logs:
+        log = read_log(path)
+        learner = np.flatnonzero(log.phase == PHASES.index("learner"))
+        starts = [i for i, j in enumerate(learner) if log.episode_step[j] == 1]
+        for a, b in zip(starts, starts[1:] + [len(learner)]):
+            ticks = learner[a:b]
+            assert list(log.episode_step[ticks]) == list(range(1, len(ticks) + 1))
+            if not (log.terminated[ticks[-1]] or log.truncated[ticks[-1]]):
+                continue  # the run ended before this car's episode did: not logged
+            v = log.speed[ticks]
+            flips, last = 0, 0.0
+            for c in log.applied[ticks, 0]:
+                if abs(c) >= SIGN_DEADBAND:
+                    flips += last != 0.0 and np.sign(c) != last
+                    last = np.sign(c)
+            want.append((v.mean(), np.mean(np.abs(v) < SLOW_SPEED), flips))
+    got = list(zip(*([v for _, v in scalars(run_dir, f"charts/{name}")]
+                     for name in ("mean_speed", "slow_share", "speed_sign_changes"))))
+    if len(logs) > 1:
+        want, got = sorted(want), sorted(got)
+    np.testing.assert_allclose(np.array(got, dtype=float), np.array(want, dtype=float),
+                               rtol=1e-5, atol=1e-6)
+    return len(want)

@@ -344,15 +344,16 @@ SCRIPT_RUNS = {  # tiny runs of 4 episodes, each with learner updates (or none: 
 }
 
 
-@pytest.mark.parametrize("script", sorted(SCRIPT_RUNS))
+@pytest.mark.parametrize("script", [*sorted(SCRIPT_RUNS), "ppo.py --num-envs 2"])
 def test_each_script_logs_the_driving_measures_of_the_episode_it_drove(tmp_path, script):
     """charts/mean_speed, slow_share and speed_sign_changes (the table of the paper's real-world
     failure modes) per episode, against the same run's tick log: a script that reads them after
     the reset-free reset has started the next episode's count logs zeros (sac.py did)."""
     from script_runs import assert_driving_logged_as_driven
-    p = subprocess.run([sys.executable, os.path.join(REPO, script), "--log-ticks",
+    name, *more = script.split()
+    p = subprocess.run([sys.executable, os.path.join(REPO, name), "--log-ticks",
                         "--total-episodes", "4", "--env.max-episode-steps", "20",
-                        *SCRIPT_RUNS[script]], cwd=tmp_path, env={**os.environ, "PYTHONPATH": REPO},
+                        *SCRIPT_RUNS[name], *more], cwd=tmp_path, env={**os.environ, "PYTHONPATH": REPO},
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
