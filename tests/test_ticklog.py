@@ -12,6 +12,7 @@ import pytest
 
 import envs
 from envs import EnvConfig, ticklog
+from script_runs import assert_driving_logged_as_driven, run_script
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -321,11 +322,9 @@ def test_unreadable_logs_raise_one_line(tmp_path):
 
 
 def test_mppi_log_ticks_records_every_step(tmp_path):
-    p = subprocess.run([sys.executable, os.path.join(REPO, "mppi.py"), "--log-ticks",
-                        "--total-episodes", "2", "--env.max-episode-steps", "15",
-                        "--num-samples", "64", "--env.base-samples", "64"], cwd=tmp_path,
-                       env={**os.environ, "PYTHONPATH": REPO}, capture_output=True, text=True,
-                       timeout=300)
+    p = run_script("mppi.py", tmp_path, "--log-ticks", "--total-episodes", "2",
+                   "--env.max-episode-steps", "15", "--num-samples", "64",
+                   "--env.base-samples", "64", timeout=300)
     assert p.returncode == 0, p.stderr
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "ticks-000.mcap"))
     run = ticklog.read_log(path)
@@ -349,12 +348,9 @@ def test_each_script_logs_the_driving_measures_of_the_episode_it_drove(tmp_path,
     """charts/mean_speed, slow_share and speed_sign_changes (the table of the paper's real-world
     failure modes) per episode, against the same run's tick log: a script that reads them after
     the reset-free reset has started the next episode's count logs zeros (sac.py did)."""
-    from script_runs import assert_driving_logged_as_driven
     name, *more = script.split()
-    p = subprocess.run([sys.executable, os.path.join(REPO, name), "--log-ticks",
-                        "--total-episodes", "4", "--env.max-episode-steps", "20",
-                        *SCRIPT_RUNS[name], *more], cwd=tmp_path, env={**os.environ, "PYTHONPATH": REPO},
-                       capture_output=True, text=True, timeout=300)
+    p = run_script(name, tmp_path, "--log-ticks", "--total-episodes", "4",
+                   "--env.max-episode-steps", "20", *SCRIPT_RUNS[name], *more, timeout=300)
     assert p.returncode == 0, p.stderr
     (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
     assert assert_driving_logged_as_driven(run_dir) == 4
