@@ -277,6 +277,11 @@ def test_slurm_dry_run_resources_and_no_slurm(tmp_path):
     assert "Traceback" not in r.stderr
 
 
+def kept_files_of(folder):
+    return [f for f in glob.glob(f"{folder}/**", recursive=True) if os.path.isfile(f)
+            and not f.endswith(".pt")]
+
+
 def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
     # a sweep folder is git-ignored and lost with its machine; the archive is what gets
     # committed, so tools/plot.py must read it exactly as it reads the sweep
@@ -318,6 +323,22 @@ def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
     shutil.copy(out / "ppo__s1" / "done.json", out / "sac__s1" / "done.json")
     r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
     assert "3 finished run(s)" in r.stdout and (dest / "sweep_sim" / "sac__s1").is_dir()
+    assert "removed" not in r.stdout
+    # a run done again (its folder deleted, the sweep run again) has a new TensorBoard name: its
+    # copy replaces the old one's, inference runs included, rather than sitting beside it
+    (tb,) = [d for d in glob.glob(f"{out}/ppo__s1/runs/*") if not d.endswith("_eval")]
+    os.rename(tb, tb + "0")
+    os.rename(tb + "_eval", tb + "0_eval")
+    r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
+    n_old = len(kept_files_of(dest / "sweep_sim" / "ppo__s1"))
+    assert r.returncode == 0 and re.search(r"\d+ file\(s\) the runs no longer have removed",
+                                           r.stdout), r.stdout
+    assert sorted(os.listdir(dest / "sweep_sim" / "ppo__s1" / "runs")) == sorted(
+        os.path.basename(d) for d in (tb + "0", tb + "0_eval"))
+    (x,) = [r for r in plot.load_sweep(str(dest / "sweep_sim")) if r.method == "ppo"]
+    assert x.folder.endswith("0") and [os.path.basename(f) for f in x.eval_folders] == [
+        os.path.basename(tb) + "0_eval"]
+    assert n_old == len(kept_files_of(out / "ppo__s1"))
     # bad input is one line
     r = run([f"{REPO}/tools/archive.py", str(tmp_path / "nope")], cwd=tmp_path)
     assert r.returncode != 0 and r.stderr.strip().startswith("error:")

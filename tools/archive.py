@@ -10,7 +10,8 @@ nothing else: done.json, elapsed.txt, log.txt and eval_log.txt, and for the trai
 inference runs (runs/*_eval) the TensorBoard event files and the per-episode paths
 (paths/episode_*.npy). The copy keeps the sweep's layout, so tools/plot.py reads it as it reads
 the sweep. Unfinished runs are skipped; running it again copies only what is new or changed, so
-it can run while the sweep goes on.
+it can run while the sweep goes on, and removes from a finished run's copy what that run no
+longer has (a run done again replaces its old copy; git keeps the old one).
 """
 from __future__ import annotations
 
@@ -36,23 +37,36 @@ def kept_files(run: str) -> list[str]:
     return rel
 
 
-def archive_sweep(sweep: str, dest: str) -> tuple[int, int]:
-    """Copy the finished runs of one sweep folder into dest; (runs archived, files copied)."""
-    runs = copied = 0
+def archive_sweep(sweep: str, dest: str) -> tuple[int, int, int]:
+    """Copy the finished runs of one sweep folder into dest; (runs archived, files copied, stale
+    files removed). A finished run's archived folder is made a copy of it: files there that the
+    run no longer has (a run done again after its folder was deleted, under a new TensorBoard
+    name, and its old inference runs) are removed, or plot would read old and new together."""
+    runs = copied = removed = 0
     for key in sorted(os.listdir(sweep)):
         run = os.path.join(sweep, key)
         _, sep, seed = key.rpartition("__s")
         if not (sep and seed.isdigit() and os.path.isfile(os.path.join(run, "done.json"))):
             continue  # not a run folder, or still running / interrupted
         runs += 1
-        for rel in kept_files(run):
+        kept = kept_files(run)
+        for rel in kept:
             src, dst = os.path.join(run, rel), os.path.join(dest, key, rel)
             if os.path.isfile(dst) and filecmp.cmp(src, dst, shallow=False):
                 continue
             os.makedirs(os.path.dirname(dst), exist_ok=True)
             shutil.copy2(src, dst)
             copied += 1
-    return runs, copied
+        keep = set(kept)
+        for dirpath, _, files in os.walk(os.path.join(dest, key), topdown=False):
+            for f in files:
+                path = os.path.join(dirpath, f)
+                if os.path.relpath(path, os.path.join(dest, key)) not in keep:
+                    os.remove(path)
+                    removed += 1
+            if dirpath != os.path.join(dest, key) and not os.listdir(dirpath):
+                os.rmdir(dirpath)
+    return runs, copied, removed
 
 
 def main(argv=None) -> int:
@@ -69,8 +83,9 @@ def main(argv=None) -> int:
             sys.exit(f"error: {s} is its own archive; give --to another folder")
     for s in a.sweeps:
         dest = os.path.join(a.to, os.path.basename(os.path.normpath(s)))
-        runs, copied = archive_sweep(s, dest)
-        print(f"{s} -> {dest}: {runs} finished run(s), {copied} file(s) copied")
+        runs, copied, removed = archive_sweep(s, dest)
+        print(f"{s} -> {dest}: {runs} finished run(s), {copied} file(s) copied"
+              + (f", {removed} file(s) the runs no longer have removed" if removed else ""))
     return 0
 
 
