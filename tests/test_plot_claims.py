@@ -43,6 +43,10 @@ def test_fig1_picks_the_episodes_that_start_after_15_and_30_minutes():
     assert plot.episodes_after(r, 15, 3).tolist() == [2, 3, 4]
     assert plot.episodes_after(r, 30, 3).tolist() == [4]
     assert plot.episodes_after(r, 31, 3).size == 0
+    # a mark the run never reaches: its panel shows the last episodes, said to be so
+    assert [(e.tolist(), ok) for e, ok in (plot.fig1_episodes(r, 30, 3),
+                                           plot.fig1_episodes(r, 31, 3))] == [
+        ([4], True), ([2, 3, 4], False)]
 
 
 def test_path_ends_are_marked_by_how_the_episode_ended():

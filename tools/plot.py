@@ -361,7 +361,8 @@ def claims_table(sim: list[Run], gap: list[Run] | None = None, reps: int = 2000)
             b, f = beats(g[m], g["mppi"], reps)
             c = crossing(g[m], level)
             ok += b > 0 and c is not None and SURPASS_WINDOW[0] <= c <= SURPASS_WINDOW[1]
-            figs.append(f"{m}: vs MPPI {f}, crosses {level:.0f} at episode {c}")
+            figs.append(f"{m}: vs MPPI {f}, crosses {level:.0f} "
+                        + (f"at episode {c}" if c is not None else "at no episode"))
         verdict = verdicts[ok] if len(have) == 2 else (
             f"{'reproduced' if ok else 'not reproduced'} for {have[0]} "
             f"({missing(g, 'sac', 'tdmpc2')[0]} not measured)")
@@ -549,11 +550,22 @@ def episodes_after(r: Run, minutes: float, n: int) -> np.ndarray:
     return np.flatnonzero(r.driven_before * CONTROL_DT / 60 >= minutes)[:n]
 
 
+def fig1_episodes(r: Run, minutes: float, n: int) -> tuple[np.ndarray, bool]:
+    """The episodes of one Fig. 1 panel and whether the run reached the mark: the first ``n``
+    that start after ``minutes`` of driving, else (200 episodes of 10 s drive 33 min at most,
+    less the shorter the early episodes) the run's last ``n``, to show how it ends."""
+    eps = episodes_after(r, minutes, n)
+    if len(eps):
+        return eps, True
+    return np.arange(max(len(r.returns) - n, 0), len(r.returns)), False
+
+
 def plot_paths_by_time(groups: dict[str, list[Run]], title: str, path: str, radius: float,
                        minutes=(0, 15, 30), per_panel: int = 3) -> bool:
     """Fig. 1: the driving paths of PPO, SAC and TD-MPC2 (the first seed of each) at the start
     and after 15 and 30 minutes of driving time (episodes and resets, 20 ms a step): the
-    ``per_panel`` episodes that start first at or after each mark."""
+    ``per_panel`` episodes that start first at or after each mark; a run that never reaches a
+    mark shows its last ``per_panel`` episodes there, titled so."""
     import matplotlib.pyplot as plt
     rows = [(m, min(groups[m], key=lambda r: r.seed)) for m in FIG1_METHODS if m in groups]
     rows = [(m, r) for m, r in rows if path_files(r.folder) and len(r.driven_before)]
@@ -565,17 +577,20 @@ def plot_paths_by_time(groups: dict[str, list[Run]], title: str, path: str, radi
         t_min = r.driven_before * CONTROL_DT / 60
         for ax, mark in zip(line, minutes):
             arena(ax, radius)
-            eps = episodes_after(r, mark, per_panel)
+            eps, reached = fig1_episodes(r, mark, per_panel)
+            head = f"{m}, seed {r.seed}: after {mark} min"
+            if not reached:
+                head = (f"{m}, seed {r.seed}: {mark} min not reached;\nits last episodes, "
+                        f"from {t_min[eps[0]]:.1f} min,")
             files = [f for f in (os.path.join(r.folder, "paths", f"episode_{i + 1:04d}.npy")
                                  for i in eps) if os.path.isfile(f)]
             if not files:
-                ax.set_title(f"{m}, seed {r.seed}: {mark} min not reached\n(its last "
-                             f"episode starts after {t_min[-1]:.1f} min)", fontsize=9)
+                ax.set_title(f"{head}\nno paths", fontsize=9)
                 continue
+            eps = [episode_number(f) - 1 for f in files]
             draw_paths(ax, files, contacts_of(files, r.lengths))
-            ax.set_title(f"{m}, seed {r.seed}: after {mark} min\nepisodes {eps[0] + 1}-"
-                         f"{eps[len(files) - 1] + 1}, return {r.returns[eps].mean():.0f}",
-                         fontsize=9)
+            ax.set_title(f"{head}\nepisodes {eps[0] + 1}-{eps[-1] + 1}, return "
+                         f"{r.returns[eps].mean():.0f}", fontsize=9)
     fig.suptitle(f"{title}: driving paths by driving time ({ENDS})")
     save(fig, path)
     return True
