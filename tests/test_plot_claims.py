@@ -189,3 +189,36 @@ def test_a_resumed_runs_wall_clock_is_the_sum_of_its_attempts(tmp_path):
     assert r.returns.tolist() == [10.0, 20.0, 30.0] and r.seconds == pytest.approx(900.0)
     (run / "done.json").write_text(json.dumps({"seconds": 1000.0, "rc": 0}))  # it counted all
     assert plot.load_sweep(str(tmp_path / "sweep_sim"))[0].seconds == pytest.approx(1000.0)
+
+
+def test_inference_table_by_hand(tmp_path):
+    # MPPI: 12 episodes on a circle of radius 2.5 in a 3 m arena (0.5 m from the wall), the last
+    # 10 drawn; two of them end early (wall contacts). TD-MPC2: an inference run of 3 episodes on
+    # a circle of radius 1 (2 m from the wall), returns 100, 200, 300, the last one 40 steps long
+    from torch.utils.tensorboard import SummaryWriter
+    t = np.linspace(0, 2 * np.pi, 50)
+
+    def paths(folder, n, r):
+        os.makedirs(folder / "paths")
+        for k in range(1, n + 1):
+            np.save(folder / "paths" / f"episode_{k:04d}.npy",
+                    np.c_[r * np.cos(t), r * np.sin(t), t])
+
+    paths(tmp_path / "mppi", 12, 2.5)
+    lens = np.full(12, 500.0)
+    lens[[0, 2, 11]] = 30  # episode 1 is outside the last 10: its contact must not count
+    mppi = curve("mppi", 1, np.arange(12) * 10.0, lengths=lens)
+    mppi.folder = str(tmp_path / "mppi")
+    ev = tmp_path / "td" / "run_eval"
+    paths(ev, 3, 1.0)
+    w = SummaryWriter(str(ev))
+    for k, (ret, n) in enumerate([(100, 500), (200, 500), (300, 40)], 1):
+        w.add_scalar("eval/episodic_return", ret, k)
+        w.add_scalar("eval/episodic_length", n, k)
+    w.close()
+    td = curve("tdmpc2", 2, np.zeros(5), eval_folders=[str(ev)])
+    no_eval = curve("tdmpc2", 3, np.zeros(5))  # no inference run: not a row's seed
+    got = rows(plot.inference_table([mppi, td, no_eval], "t", 3.0))
+    # MPPI's last 10 returns: 20..110, mean 65; contacts at episodes 3 and 12
+    assert got["mppi"][1:] == ["1", "10", "65 ± 0", "2 of 10", "0.50 ± 0.00"]
+    assert got["tdmpc2"][1:] == ["2", "3", "200 ± 0", "1 of 3", "2.00 ± 0.00"]

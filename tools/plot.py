@@ -6,7 +6,8 @@ Per sweep NAME (the folder's name): NAME_returns.png (Fig. 3: episode return aga
 mean and std over seeds, MPPI as a horizontal line), NAME_paths_METHOD.png (Fig. 1: driving
 paths at the start, middle and end of training, seed of the first run), NAME_eval_METHOD.png
 (Fig. 5: the paths of a --eval-checkpoint run against MPPI's, where the sweep has one) and
-NAME_table.md (mean return over the last 20 episodes) and NAME_stats.md (per method the
+NAME_table.md (mean return over the last 20 episodes), NAME_inference.md (Fig. 5 in numbers:
+return, wall contacts and distance from the wall at inference) and NAME_stats.md (per method the
 interquartile mean of the seeds' last-20 returns with a stratified-bootstrap 95% confidence
 interval, and the probability of improvement over the MPPI baseline with its interval, both by
 rliable, the statistics library of Agarwal et al., 2021, made for few-seed RL results); with
@@ -257,6 +258,47 @@ def driving_table(runs: list[Run], title: str) -> str:
                     f"{ms([100 * last_mean(r.slow_share) for r in rs], '.0f')}% | "
                     f"{ms([last_mean(r.sign_changes) for r in rs], '.1f')} | "
                     f"{ms(per100, '.1f')} |")
+    return "\n".join(rows) + "\n"
+
+
+def wall_distance(files: list[str], radius: float) -> float:
+    """Mean distance from the wall over every step of the given paths (x, y from the arena's
+    centre), in m: how close to the boundary a method drives (the paper's Fig. 5: TD-MPC2
+    "along the inside of the track", MPPI "occasionally contacts the track boundaries")."""
+    d = [radius - np.hypot(p[:, 0], p[:, 1]) for p in (np.load(f) for f in files) if len(p)]
+    return float(np.mean(np.concatenate(d))) if d else float("nan")
+
+
+def inference_table(runs: list[Run], title: str, radius: float, n: int = 10) -> str:
+    """Fig. 5 in numbers, descriptive (no verdict): each learner run's inference episodes (its
+    last --eval-checkpoint run) and, for MPPI, which does not learn, its run's last ``n``
+    episodes: mean return, episodes that ended in a wall contact, mean distance from the wall."""
+    rows = [f"### {title}: at inference (learners: the trained policy, deterministic; MPPI: its "
+            f"last {n} episodes)", "",
+            "| method | seeds | episodes per seed | return | ended in a wall contact "
+            "| distance from the wall (m) |", "|---|---|---|---|---|---|"]
+    for m, rs in by_method(runs).items():
+        got = []  # (seed, returns, lengths, path files)
+        for r in rs:
+            if m == "mppi":
+                files = path_files(r.folder)[-n:]
+                eps = [episode_number(f) - 1 for f in files]
+                got.append((r.seed, r.returns[eps], r.lengths, files))  # by episode number
+            elif r.eval_folders:
+                ev = scalars(r.eval_folders[-1])
+                rets = np.array([e.value for e in ev.get("eval/episodic_return", [])])
+                lens = np.array([e.value for e in ev.get("eval/episodic_length", [])])
+                got.append((r.seed, rets, lens, path_files(r.eval_folders[-1])))
+        if not got:
+            continue
+        ret = [g[1].mean() for g in got]
+        per = sorted({len(g[3]) for g in got})
+        hits = sum(sum(contacts_of(files, lens)) for _, _, lens, files in got)
+        dist = [wall_distance(g[3], radius) for g in got]
+        rows.append(f"| {m} | {','.join(str(g[0]) for g in got)} | "
+                    f"{'/'.join(map(str, per))} | {np.mean(ret):.0f} ± {np.std(ret):.0f} | "
+                    f"{hits} of {sum(len(g[3]) for g in got)} | "
+                    f"{np.nanmean(dist):.2f} ± {np.nanstd(dist):.2f} |")
     return "\n".join(rows) + "\n"
 
 
@@ -686,7 +728,7 @@ def main(argv=None) -> int:
     p.add_argument("--readme", default=None, metavar="FILE",
                    help="also write the tables into FILE between its '<!-- plot:NAME -->' and "
                         "'<!-- /plot:NAME -->' markers (NAME: stats_SWEEP, driving_SWEEP, "
-                        "claims); markers it lacks are left alone")
+                        "inference_SWEEP, claims); markers it lacks are left alone")
     a = p.parse_args(argv)
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     import envs
@@ -721,7 +763,12 @@ def main(argv=None) -> int:
         print(dr)
         with open(os.path.join(a.out, f"{name}_driving.md"), "w") as f:
             f.write(dr)
+        inf = inference_table(runs, name, a.wall_radius)
+        print(inf)
+        with open(os.path.join(a.out, f"{name}_inference.md"), "w") as f:
+            f.write(inf)
         blocks[f"stats_{name}"], blocks[f"driving_{name}"] = st, dr
+        blocks[f"inference_{name}"] = inf
         plot_returns(runs, name, os.path.join(a.out, f"{name}_returns.png"), a.smooth)
         groups = by_method(runs)
         plot_paths_by_time(groups, name, os.path.join(a.out, f"{name}_fig1_paths.png"),
