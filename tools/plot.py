@@ -508,8 +508,8 @@ def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> Non
             k = np.ones(smooth) / smooth
             y = np.stack([np.convolve(row, k, mode="valid") for row in y])
         x = np.arange(1, y.shape[1] + 1) + (smooth - 1 if smooth > 1 and n >= smooth else 0)
-        n = f"{len(rs)} seed" + "s" * (len(rs) != 1)
-        line, = ax.plot(x, y.mean(0), color=COLORS.get(m), label=f"{m} ({n})")
+        seeds = f"{len(rs)} seed" + "s" * (len(rs) != 1)
+        line, = ax.plot(x, y.mean(0), color=COLORS.get(m), label=f"{m} ({seeds})")
         ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=line.get_color(),
                         alpha=0.2)
     if "mppi" in groups:
