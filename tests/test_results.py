@@ -41,8 +41,7 @@ def test_each_finished_run_loads_with_the_episodes_its_log_printed(sweep):
             assert run.eval_folders and all(plot.path_files(d) for d in run.eval_folders), key
 
 
-@pytest.mark.skipif(not (os.path.isdir(os.path.join(REPO, ".git")) or
-                         os.path.isfile(os.path.join(REPO, ".git"))) or not shutil.which("git"),
+@pytest.mark.skipif(not os.path.exists(os.path.join(REPO, ".git")) or not shutil.which("git"),
                     reason="not a git checkout")
 def test_archived_events_and_paths_are_not_git_ignored():
     files = [f for folder in FINISHED for f in

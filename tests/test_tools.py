@@ -330,7 +330,7 @@ def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
     os.rename(tb, tb + "0")
     os.rename(tb + "_eval", tb + "0_eval")
     r = run([f"{REPO}/tools/archive.py", str(out), "--to", str(dest)], cwd=tmp_path)
-    n_old = len(kept_files_of(dest / "sweep_sim" / "ppo__s1"))
+    n_archived = len(kept_files_of(dest / "sweep_sim" / "ppo__s1"))
     assert r.returncode == 0 and re.search(r"\d+ file\(s\) the runs no longer have removed",
                                            r.stdout), r.stdout
     assert sorted(os.listdir(dest / "sweep_sim" / "ppo__s1" / "runs")) == sorted(
@@ -338,7 +338,7 @@ def test_archive_keeps_what_plot_reads_and_no_weights(tmp_path):
     (x,) = [r for r in plot.load_sweep(str(dest / "sweep_sim")) if r.method == "ppo"]
     assert x.folder.endswith("0") and [os.path.basename(f) for f in x.eval_folders] == [
         os.path.basename(tb) + "0_eval"]
-    assert n_old == len(kept_files_of(out / "ppo__s1"))
+    assert n_archived == len(kept_files_of(out / "ppo__s1"))  # the whole run, nothing else
     # bad input is one line
     r = run([f"{REPO}/tools/archive.py", str(tmp_path / "nope")], cwd=tmp_path)
     assert r.returncode != 0 and r.stderr.strip().startswith("error:")
