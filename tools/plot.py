@@ -261,6 +261,13 @@ def driving_table(runs: list[Run], title: str) -> str:
     return "\n".join(rows) + "\n"
 
 
+def eval_episodes(folder: str) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and lengths of an inference run's episodes (its eval/ scalars)."""
+    ev = scalars(folder)
+    return tuple(np.array([e.value for e in ev.get(f"eval/episodic_{k}", [])])
+                 for k in ("return", "length"))
+
+
 def wall_distance(files: list[str], radius: float) -> float:
     """Mean distance from the wall over every step of the given paths (x, y from the arena's
     centre), in m: how close to the boundary a method drives (the paper's Fig. 5: TD-MPC2
@@ -285,9 +292,7 @@ def inference_table(runs: list[Run], title: str, radius: float, n: int = 10) -> 
                 eps = [episode_number(f) - 1 for f in files]
                 got.append((r.seed, r.returns[eps], r.lengths, files))  # by episode number
             elif r.eval_folders:
-                ev = scalars(r.eval_folders[-1])
-                rets = np.array([e.value for e in ev.get("eval/episodic_return", [])])
-                lens = np.array([e.value for e in ev.get("eval/episodic_length", [])])
+                rets, lens = eval_episodes(r.eval_folders[-1])
                 got.append((r.seed, rets, lens, path_files(r.eval_folders[-1])))
         if not got:
             continue
@@ -647,9 +652,7 @@ def plot_eval(run: Run, mppi: Run | None, title: str, path: str, radius: float,
     files = path_files(ev)
     if not files:
         return False
-    ev_s = scalars(ev)
-    rets = [e.value for e in ev_s.get("eval/episodic_return", [])]
-    lens = [e.value for e in ev_s.get("eval/episodic_length", [])]
+    rets, lens = (list(x) for x in eval_episodes(ev))
     # the figures of the episodes drawn: the first n of the evaluation, the last n of MPPI's run
     panels = [(f"{run.method}, seed {run.seed} (trained, deterministic)", files[:n], rets, lens)]
     if mppi is not None:
