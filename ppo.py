@@ -592,6 +592,9 @@ def main() -> None:
             "collisions": collisions, "updates": updates, "run_name": run_name, "rng": rng_state(),
             # the cars where they stand (None: the real car), and which wait for the update
             "env": [env.unwrapped.snapshot() for env in cars], "running": list(running)})
+        saved_episode[0] = episode
+
+    saved_episode = [episode]  # the episode count of the checkpoint on disk
 
     maps = [action_map(env) for env in cars]
     obs = [None] * args.num_envs
@@ -616,10 +619,22 @@ def main() -> None:
               f"{args.env.max_episode_steps} steps hold {args.total_episodes * args.env.max_episode_steps}; "
               f"the smallest run that updates: {SMALLEST_RUN}", file=sys.stderr, flush=True)
     in_update, interrupted, lost = False, False, ""
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # the real car has its own
-        signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
-    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started in the background by a
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # script: kill -INT still saves
+    stop = {"requested": False}
+    if not args.real:
+        # the sim: the first Ctrl-C or SIGTERM stops at the next control step or after the
+        # update, and the checkpoint of the last finished episode stays, so that the resume
+        # is exact (the episodes cut short are driven again); a second one stops at once
+        def on_signal(signum, frame):
+            stop["requested"] = True
+            signal.signal(signum, signal.default_int_handler)
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+    else:  # the real car stops at once (its driver's own SIGTERM handler, if it set one)
+        if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+            signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: like Ctrl-C
+        if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started in the background by
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # a script: -INT saves
     try:
         full = sum(len(r["rewards"]) for r in rollout) >= args.num_steps
         saved = ckpt.get("env") if ckpt is not None else None
@@ -639,7 +654,7 @@ def main() -> None:
             new_episode(i, first)
         if full:
             running = [False] * args.num_envs  # resumed with a full rollout: update first
-        while episode < args.total_episodes:
+        while episode < args.total_episodes and not stop["requested"]:
             active = [i for i in range(args.num_envs) if running[i]]
             if not active:
                 # every car holds a finished episode: update while paused, then reset-free resets
@@ -745,6 +760,7 @@ def main() -> None:
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
                 checkpoint()
+        interrupted = stop["requested"] and episode < args.total_episodes
     except KeyboardInterrupt:
         interrupted = True
     except envs.RealCarUnavailable as e:  # a lost device (the car has braked)
@@ -755,14 +771,23 @@ def main() -> None:
                 env.close()  # stops the car
             except envs.RealCarUnavailable as e:
                 lost = lost or f"lost the car ({e})"
-        if (interrupted or lost) and not in_update:
-            checkpoint()  # unfinished episodes are dropped; the rollout keeps whole ones
+        # the real car: unfinished episodes are dropped, the rollout keeps whole ones; the sim
+        # (and an update cut short) keeps the checkpoint of the last finished episode, so that
+        # the resume is exact (what was cut short is done again)
+        if (interrupted or lost) and not in_update and args.real:
+            checkpoint()
         writer.close()
     if interrupted or lost:
-        where = (f"checkpoint {ckpt_path} kept from the last finished episode" if in_update
+        kept = in_update or not args.real
+        where = (f"checkpoint {ckpt_path} kept from the last finished episode" if kept
                  else f"saved {ckpt_path}") if args.save_model else "nothing saved (--no-save-model)"
-        print(f"{'error: ' + lost if lost else 'interrupted'} at episode {episode}: car stopped, "
-              f"{where}; continue with --resume {ckpt_path}", file=sys.stderr)
+        if args.save_model and os.path.exists(ckpt_path):
+            where += f"; continue with --resume {ckpt_path}"
+        elif args.save_model:
+            where = "nothing saved yet (no episode had finished)"
+        at = saved_episode[0] if kept and args.save_model else episode
+        print(f"{'error: ' + lost if lost else 'interrupted'} at episode {at}: car stopped, "
+              f"{where}", file=sys.stderr)
         sys.exit(1 if lost else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates in {(time.time() - start) / 60:.1f} min", flush=True)

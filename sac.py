@@ -481,8 +481,10 @@ def main() -> None:
                     "torch": torch.get_rng_state()},
             "env": env.unwrapped.snapshot()})  # the car where it stands (None: the real car)
 
-    # Ctrl-C or SIGTERM: the first one ends the episode here and saves (the loop checks `stop`);
-    # a second one raises KeyboardInterrupt at once.
+    # Ctrl-C or SIGTERM: the first one stops at the next step or update (the loop checks `stop`);
+    # in the sim the checkpoint of the last finished episode stays (an episode or update burst
+    # cut short is done again at the resume, so the run resumes exactly); the real car, which no
+    # checkpoint can put back, saves what it has. A second one raises KeyboardInterrupt at once.
     stop = {"why": None}
 
     def on_signal(signum, frame):
@@ -535,18 +537,18 @@ def main() -> None:
                     ep_len += 1
             except envs.RealCarUnavailable as e:  # a lost device: save what we have and stop
                 stop["why"] = f"lost the car ({e})"
-            if ep_len == 0:  # stopped before the first step: no episode
+            if ep_len == 0 or (not (terminated or truncated) and not args.real):
+                # stopped before the first step, or (the sim) part-way: no episode; the last
+                # checkpoint stays, so the resumed run drives this episode again, exactly
                 episode -= 1
                 break
             collisions += int(terminated)
-            if "episode_path" in info:
-                np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
             drive = env.unwrapped.episode_stats()  # Sec. IV-D: slow, back and forth (the reset
             # below starts the next episode's count, so read it now)
 
             # ---- learn while paused: one update per env step after the warm-up (UTD 1) ----
             # (the episode that crosses learning_starts gets its steps beyond it; updates owed by
-            # an interrupted run are done after the first episode of the resumed one)
+            # an interrupted real-car run are done after the first episode of the resumed one)
             update_start = time.time()
             n_updates = max(0, global_step - args.learning_starts - num_updates)
             stats = torch.zeros(7, device=device)  # summed per update, read once per episode
@@ -585,6 +587,9 @@ def main() -> None:
                 num_updates += 1
                 done_updates += 1
             update_seconds = time.time() - update_start
+            if done_updates < n_updates and not args.real:  # the sim, stopped mid-burst: as above
+                episode -= 1
+                break
 
             # ---- the reset-free reset (the base policy drives out of a collision) ----
             reset_steps = None
@@ -597,6 +602,8 @@ def main() -> None:
                     stop["why"] = f"lost the car ({e})"
 
             # ---- bookkeeping, checkpoint, progress ----
+            if "episode_path" in info:
+                np.save(f"runs/{run_name}/paths/episode_{episode:04d}.npy", info["episode_path"])
             now = time.time()
             elapsed = now - start_time
             sps = (global_step - start_step) / max(elapsed, 1e-9)
@@ -654,6 +661,8 @@ def main() -> None:
     if stop["why"] is not None:
         saved = (f"; continue with --resume {ckpt_path}" if args.save_model and os.path.exists(ckpt_path)
                  else "; nothing saved")
+        if not args.real and saved != "; nothing saved" and stop["why"].startswith("interrupted"):
+            saved = f" (the sim resumes exactly from the checkpoint of episode {episode}){saved}"
         lost = stop["why"].startswith("lost")
         print(f"{'error: ' if lost else ''}{stop['why']} at episode {episode}: car stopped{saved}",
               file=sys.stderr)

@@ -1102,6 +1102,9 @@ def main() -> None:
             "episode": episode, "collisions": collisions, "updates": updates,
             "deadline_misses": misses, "run_name": run_name, "rng": rng_state(),
             "env": env.unwrapped.snapshot()})  # the car where it stands (None: the real car)
+        saved_episode[0] = episode
+
+    saved_episode = [episode]  # the episode the checkpoint on disk ends with
 
     centre, half = action_map(env)
     start, start_step, ep_lengths = time.time(), global_step, []
@@ -1153,7 +1156,8 @@ def main() -> None:
             misses += stats.misses(args.plan_deadline_ms)
 
             # --- learn while paused: update-to-data ratio 1 once the warm-up is collected ---
-            # (a Ctrl-C stops the updates; the ones left are made up after the next episode)
+            # (a Ctrl-C stops the updates; on the real car the ones left are made up after the
+            # next episode)
             t_update, metrics = time.time(), []
             if global_step >= args.seed_steps and len(buffer.starts) > 0:
                 if updates == 0:
@@ -1169,6 +1173,8 @@ def main() -> None:
                         print(f"update {done}/{burst} of the burst, {left / 60:.1f} min left",
                               flush=True)
             update_seconds = time.time() - t_update
+            if updates < global_step and stop.requested and not args.real:
+                break  # the sim, stopped mid-burst: the last checkpoint stays (see below)
 
             now = time.time()
             sps = (global_step - start_step) / max(now - start, 1e-9)
@@ -1227,15 +1233,26 @@ def main() -> None:
             env.close()  # stops the car
         except envs.RealCarUnavailable as e:
             device_error = device_error or str(e)
-        if (stop.requested or device_error) and not hard_stop:
-            checkpoint()  # everything up to the last finished episode (and its updates)
+        # the real car: everything up to the last finished episode (and its updates); the sim
+        # keeps the checkpoint of its last finished episode, so that the resume is exact (the
+        # episode or update burst cut short is done again)
+        if (stop.requested or device_error) and not hard_stop and args.real:
+            checkpoint()
         writer.close()
     if stop.requested or device_error:
-        what = (f"saved {ckpt_path}" if not hard_stop else f"kept the last {ckpt_path}") \
-            if args.save_model else "nothing saved (--no-save-model)"
         why = f"error: lost the car ({device_error})" if device_error else "interrupted"
-        print(f"{why} at episode {episode}: car stopped, {what}; continue with "
-              f"--resume {ckpt_path}", file=sys.stderr)
+        if not args.save_model:
+            what = "nothing saved (--no-save-model)"
+        elif not os.path.exists(ckpt_path):
+            what = "nothing saved yet (no episode had finished)"
+        elif args.real:
+            what = (f"kept the last {ckpt_path}" if hard_stop else f"saved {ckpt_path}")
+            what += f"; continue with --resume {ckpt_path}"
+        else:
+            what = (f"kept the last {ckpt_path} (the sim resumes exactly from the end of episode "
+                    f"{saved_episode[0]}); continue with --resume {ckpt_path}")
+        print(f"{why} at episode {episode if args.real else saved_episode[0]}: car stopped, "
+              f"{what}", file=sys.stderr)
         sys.exit(1 if device_error else 130)
     print(f"done: {episode} episodes, {global_step} steps, {collisions} collisions, "
           f"{updates} updates, {misses} deadline misses in {(time.time() - start) / 60:.1f} min",

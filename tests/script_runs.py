@@ -108,6 +108,35 @@ def interrupt_after(script, cwd, episode, *args, sigint_ignored=False):
     return proc, out, err
 
 
+def interrupt_at(script, cwd, target, call, *args):
+    """Run the script's main() in a subprocess whose ``target`` ("module:function" or
+    "module:Class.method") sends
+    the process SIGINT on its ``call``-th call (after doing its work), so that the Ctrl-C lands
+    at a known point: an env step is part-way through an episode, a replay-buffer sample
+    part-way through an update burst. Returns (the process, its stdout, its stderr)."""
+    module, _, attr = target.partition(":")
+    owner_path, _, method = attr.rpartition(".")
+    code = f"""
+import importlib, os, signal, sys
+sys.argv = [{script!r}, *{list(args)!r}]
+main = importlib.import_module({os.path.splitext(script)[0]!r}).main
+owner = importlib.import_module({module!r})
+for name in {owner_path!r}.split(".") if {owner_path!r} else []:
+    owner = getattr(owner, name)
+inner, calls = getattr(owner, {method!r}), [0]
+def counted(*a, **k):
+    out = inner(*a, **k)
+    calls[0] += 1
+    if calls[0] == {call}:
+        os.kill(os.getpid(), signal.SIGINT)
+    return out
+setattr(owner, {method!r}, counted)
+main()
+"""
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": REPO}, timeout=180)
+
+
 def kill_after_first_checkpoint(script, cwd, *args):
     """Start a long run and SIGKILL it as soon as its first checkpoint is on disk, as a session
     end or a lost machine does (no handler runs): the checkpoint's path."""

@@ -16,7 +16,7 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after,  # noqa: E402
+from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
                          kill_after_first_checkpoint, lengths, load, run_script, scalars,
                          software_steps, train)
 import envs  # noqa: E402
@@ -142,6 +142,34 @@ def test_a_killed_sim_run_resumes_exactly_at_the_start_of_its_next_episode(tmp_p
     a, b = load(path), load(other)
     for k in ("agent", "obs_rms", "return_rms", "rollout", "env", "global_step", "rng"):
         assert_same_tensors(a[k], b[k], k)
+
+
+@pytest.mark.parametrize("where", ["mid-episode", "in the update"])
+def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained, tmp_path, where):
+    """Ctrl-C (or SIGTERM, as a session's end sends) 5 steps into episode 2, or during the
+    first update: the checkpoint of the last whole episode stays (1, or the one that filled
+    the rollout) and the resume gives the uninterrupted run bit for bit (the checkpoint used to
+    hold the car where it stopped, and the normaliser the cut episode's observations)."""
+    _, run_dir, out = trained
+    lens = [n for _, _, n, _ in episodes(out)]
+    assert lens[1] > 5 and lens[0] < 30  # --num-steps 30: the first update after episode 2+
+    target, call = (("envs.mdp:ResetFreeEnv.step", lens[0] + 5) if where == "mid-episode"
+                    else ("ppo:ppo_update", 1))
+    p1 = interrupt_at("ppo.py", tmp_path, target, call, "--total-episodes", "4", *TINY)
+    assert p1.returncode == 130, p1.stderr
+    assert "kept from the last finished episode" in p1.stderr and "Traceback" not in p1.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    k = load(path)["episode"]
+    full = next(i for i, n in enumerate(np.cumsum(lens), 1) if n >= 30)
+    assert k == (1 if where == "mid-episode" else full) and f"at episode {k}:" in p1.stderr
+    assert episodes(p1.stdout) == episodes(out)[:k]
+    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p.returncode == 0, p.stderr
+    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    for key in ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env", "global_step",
+                "updates", "rng"):
+        assert_same_tensors(a[key], b[key], key)
 
 
 def test_resume_continues_counters_rollout_and_normalisers(tmp_path):

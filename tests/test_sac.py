@@ -15,7 +15,8 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after, lengths, load,  # noqa: E402
+from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
+                         lengths, load,
                          run_script, scalars, software_steps, train)
 import envs  # noqa: E402
 import sac  # noqa: E402
@@ -197,6 +198,34 @@ def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tm
     for k in ("actor", "qf1", "qf2", "qf1_target", "qf2_target", "log_alpha", "buffer", "env",
               "q_optimizer", "actor_optimizer", "a_optimizer", "global_step", "num_updates"):
         assert_same_tensors(a[k], b[k], k)
+
+
+@pytest.mark.parametrize("where", ["mid-episode", "mid-burst"])
+def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained, tmp_path, where):
+    """Ctrl-C (or SIGTERM, as a session's end sends) 5 steps into episode 3, or at the third
+    update of the first burst (after episode 2): the checkpoint of the last whole episode (2,
+    or 1) stays, nothing of the cut episode is logged, and the resume gives the uninterrupted
+    run bit for bit (the cut episode used to be logged as a short one and saved, and the
+    updates cut short came one episode late)."""
+    _, run_dir, out = trained
+    lens = [n for _, _, n, _ in episodes(out)]
+    assert lens[2] > 5 and sum(lens[:2]) > WARMUP  # the first burst comes after episode 2
+    target, call, k = (("envs.mdp:ResetFreeEnv.step", sum(lens[:2]) + 5, 2) if where == "mid-episode"
+                       else ("sac:ReplayBuffer.sample", 3, 1))
+    p1 = interrupt_at("sac.py", tmp_path, target, call, "--total-episodes", "4", *TINY)
+    assert p1.returncode == 130, p1.stderr
+    assert f"resumes exactly from the checkpoint of episode {k}" in p1.stderr
+    assert "Traceback" not in p1.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    assert load(path)["episode"] == k and episodes(p1.stdout) == episodes(out)[:k]
+    assert len(glob.glob(os.path.join(os.path.dirname(path), "paths", "*.npy"))) == k
+    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p.returncode == 0, p.stderr
+    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
+    for key in ("actor", "qf1", "qf2", "log_alpha", "buffer", "env", "actor_optimizer",
+                "global_step", "num_updates", "rng"):
+        assert_same_tensors(a[key], b[key], key)
 
 
 def test_hard_target_update_copies_the_critics(tmp_path):

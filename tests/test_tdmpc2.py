@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after,  # noqa: E402
+from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
                          kill_after_first_checkpoint, lengths, load, run_script, scalars,
                          software_steps, train)
 import tdmpc2  # noqa: E402
@@ -660,6 +660,33 @@ def test_a_killed_sim_run_resumes_exactly_as_if_never_stopped(tmp_path):
     (other,) = glob.glob(str(tmp_path / "whole" / "runs" / "*" / "checkpoint.pt"))
     a, b = load(path), load(other)
     assert a["updates"] > 0
+    for key in ("agent", "buffer", "env", "global_step", "updates", "rng"):
+        assert_same_tensors(a[key], b[key], key)
+
+
+@pytest.mark.parametrize("where", ["mid-episode", "mid-burst"])
+def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained, tmp_path, where):
+    """Ctrl-C (or SIGTERM, as a session's end sends) 5 steps into episode 4, or at the third
+    update of the warm-up's burst: the checkpoint of the last whole episode stays and the
+    resume gives the uninterrupted run bit for bit (the checkpoint used to hold the car where
+    it stopped and the updates cut short, so the resumed run parted from it)."""
+    _, run_dir, out = trained
+    lens = [n for _, _, n, _ in episodes(out)]
+    assert lens[3] > 5
+    target, call = (("envs.mdp:ResetFreeEnv.step", sum(lens[:3]) + 5) if where == "mid-episode"
+                    else ("tdmpc2:EpisodeBuffer.sample", 3))
+    p1 = interrupt_at("tdmpc2.py", tmp_path, target, call, "--total-episodes", "4", *TINY)
+    assert p1.returncode == 130, p1.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    k = load(path)["episode"]
+    burst = next(i for i, n in enumerate(np.cumsum(lens), 1) if n >= 40)  # --seed-steps 40
+    assert k == (3 if where == "mid-episode" else burst - 1)
+    assert f"resumes exactly from the end of episode {k}" in p1.stderr
+    assert "Traceback" not in p1.stderr and episodes(p1.stdout) == episodes(out)[:k]
+    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
+    assert p.returncode == 0, p.stderr
+    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
+    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
     for key in ("agent", "buffer", "env", "global_step", "updates", "rng"):
         assert_same_tensors(a[key], b[key], key)
 
