@@ -1123,7 +1123,7 @@ def main() -> None:
     try:
         if ckpt is not None and ckpt.get("env") is not None:  # the sim: on exactly where it was
             obs = env.unwrapped.restore(ckpt["env"])
-            if env.unwrapped.episode_steps:  # saved at the run's end or by Ctrl-C: reset-free reset
+            if env.unwrapped.episode_steps:  # saved at the run's end (or mid-episode, before 0a2e4ce)
                 obs, _ = env.reset()
         else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
             obs, _ = env.reset(seed=args.seed)

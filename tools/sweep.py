@@ -337,7 +337,8 @@ STOP_GRACE_S = 60  # the script's time to save after SIGTERM (submitit warns 90 
 def _ignore_preemption_signals() -> None:
     """In the script's process before exec: Slurm sends its warning signal (USR2 for submitit)
     to every process of the job, and by default it would kill the script mid-episode; stopping
-    the script is the job's to do (SIGTERM: it finishes the episode and saves)."""
+    the script is the job's to do (SIGTERM: it stops the car; in the sim the checkpoint of its last
+    whole episode stays, so the resume is exact)."""
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)
     signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
@@ -360,7 +361,7 @@ def stop_script(pid: int, grace_s: float = STOP_GRACE_S) -> None:
 
 class SlurmRun(submitit.helpers.Checkpointable):
     """One run as a submitit job: run_one on the node. On preemption or near --time submitit
-    calls checkpoint() in the job: it stops the script (which saves its checkpoint) and returns
+    calls checkpoint() in the job: it stops the script (whose last checkpoint stays) and returns
     the same call, which submitit requeues; the requeued run_one then resumes the checkpoint."""
 
     def __init__(self) -> None:
