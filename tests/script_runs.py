@@ -110,10 +110,10 @@ def interrupt_after(script, cwd, episode, *args, sigint_ignored=False):
 
 def interrupt_at(script, cwd, target, call, *args):
     """Run the script's main() in a subprocess whose ``target`` ("module:function" or
-    "module:Class.method") sends
-    the process SIGINT on its ``call``-th call (after doing its work), so that the Ctrl-C lands
-    at a known point: an env step is part-way through an episode, a replay-buffer sample
-    part-way through an update burst. Returns (the process, its stdout, its stderr)."""
+    "module:Class.method") sends the process SIGINT on its ``call``-th call (after doing its
+    work), so that the Ctrl-C lands at a known point: an env step is part-way through an
+    episode, a replay-buffer sample part-way through an update burst. Returns (the process,
+    its stdout, its stderr)."""
     module, _, attr = target.partition(":")
     owner_path, _, method = attr.rpartition(".")
     code = f"""
@@ -138,8 +138,8 @@ main()
 
 
 def kill_after_first_checkpoint(script, cwd, *args):
-    """Start a long run and SIGKILL it as soon as its first checkpoint is on disk, as a session
-    end or a lost machine does (no handler runs): the checkpoint's path."""
+    """Start a long run and SIGKILL it as soon as its first checkpoint is on disk, as a lost
+    machine does (no handler runs): the checkpoint's path."""
     import signal
     import time
     with open(os.path.join(str(cwd), "killed_run.log"), "w") as log:

@@ -641,7 +641,7 @@ def test_training_updates_between_episodes(trained):
 
 
 def test_a_killed_sim_run_resumes_exactly_as_if_never_stopped(tmp_path):
-    """SIGKILL after the first checkpoint (as a session's end does) and a resume to k + 2
+    """SIGKILL after the first checkpoint (as a lost machine does) and a resume to k + 2
     episodes give the uninterrupted (k + 2)-episode run bit for bit, its updates included: the
     checkpoint carries the car, the base policy and the env's RNGs (a resume used to restart
     the car at its initial pose). k is whatever episode the kill landed after (a loaded
