@@ -45,6 +45,19 @@ def assert_same_tensors(a, b, where=""):
         assert a == b or (a != a and b != b), where  # NaN equals NaN here
 
 
+def assert_resume_completes(run, cwd, path, first_stdout, whole_stdout, whole_run_dir, keys,
+                            total="4"):
+    """Resume the checkpoint at ``path`` to ``total`` episodes and check that it completes the
+    uninterrupted run: the part before (``first_stdout``) and the resumed part print its
+    episodes, and the two final checkpoints hold the same ``keys``, bit for bit."""
+    p = run(cwd, "--resume", path, "--total-episodes", total)
+    assert p.returncode == 0, p.stderr
+    assert episodes(first_stdout) + episodes(p.stdout) == episodes(whole_stdout)
+    a, b = load(path), load(os.path.join(whole_run_dir, "checkpoint.pt"))
+    for k in keys:
+        assert_same_tensors(a[k], b[k], k)
+
+
 def load(path):
     return torch.load(path, weights_only=True)
 

@@ -16,9 +16,9 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
-                         kill_after_first_checkpoint, lengths, load, run_script, scalars,
-                         software_steps, train)
+from script_runs import (assert_resume_completes, assert_same_tensors, episodes,  # noqa: E402
+                         interrupt_after, interrupt_at, kill_after_first_checkpoint, lengths,
+                         load, run_script, scalars, software_steps, train)
 import envs  # noqa: E402
 import ppo  # noqa: E402
 
@@ -113,13 +113,9 @@ def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tm
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
     first = load(path)
     assert first["updates"] == 0 and sum(len(e["rewards"]) for e in first["rollout"]) >= 30
-    p2 = run(tmp_path, "--resume", path, "--total-episodes", "4")
-    assert p2.returncode == 0, p2.stderr
-    assert episodes(p.stdout) + episodes(p2.stdout) == episodes(out)
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
-    for k in ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env", "running",
-              "global_step", "updates", "rng"):
-        assert_same_tensors(a[k], b[k], k)
+    assert_resume_completes(run, tmp_path, path, p.stdout, out, run_dir,
+                            ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env",
+                             "running", "global_step", "updates", "rng"))
 
 
 def test_a_killed_sim_run_resumes_exactly_at_the_start_of_its_next_episode(tmp_path):
@@ -163,13 +159,9 @@ def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained,
     full = next(i for i, n in enumerate(np.cumsum(lens), 1) if n >= 30)
     assert k == (1 if where == "mid-episode" else full) and f"at episode {k}:" in p1.stderr
     assert episodes(p1.stdout) == episodes(out)[:k]
-    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
-    assert p.returncode == 0, p.stderr
-    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
-    for key in ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env", "global_step",
-                "updates", "rng"):
-        assert_same_tensors(a[key], b[key], key)
+    assert_resume_completes(run, tmp_path, path, p1.stdout, out, run_dir,
+                            ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env",
+                             "global_step", "updates", "rng"))
 
 
 def test_resume_continues_counters_rollout_and_normalisers(tmp_path):

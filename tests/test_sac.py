@@ -15,9 +15,8 @@ import torch
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
-                         lengths, load,
-                         run_script, scalars, software_steps, train)
+from script_runs import (assert_resume_completes, episodes, interrupt_after,  # noqa: E402
+                         interrupt_at, lengths, load, run_script, scalars, software_steps, train)
 import envs  # noqa: E402
 import sac  # noqa: E402
 
@@ -191,13 +190,10 @@ def test_a_resumed_sim_run_drives_on_exactly_as_an_uninterrupted_one(trained, tm
     assert p.returncode == 0, p.stderr
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
     assert load(path)["env"]["car"]["state"] != [0.0, -1.5, 0, 0, 0, 0, 0]
-    p2 = run(tmp_path, "--resume", path, "--total-episodes", "4")
-    assert p2.returncode == 0, p2.stderr
-    assert episodes(p.stdout) + episodes(p2.stdout) == episodes(out)
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
-    for k in ("actor", "qf1", "qf2", "qf1_target", "qf2_target", "log_alpha", "buffer", "env",
-              "q_optimizer", "actor_optimizer", "a_optimizer", "global_step", "num_updates"):
-        assert_same_tensors(a[k], b[k], k)
+    assert_resume_completes(run, tmp_path, path, p.stdout, out, run_dir,
+                            ("actor", "qf1", "qf2", "qf1_target", "qf2_target", "log_alpha",
+                             "buffer", "env", "q_optimizer", "actor_optimizer", "a_optimizer",
+                             "global_step", "num_updates"))
 
 
 @pytest.mark.parametrize("where", ["mid-episode", "mid-burst"])
@@ -210,8 +206,8 @@ def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained,
     _, run_dir, out = trained
     lens = [n for _, _, n, _ in episodes(out)]
     assert lens[2] > 5 and sum(lens[:2]) > WARMUP  # the first burst comes after episode 2
-    target, call, k = (("envs.mdp:ResetFreeEnv.step", sum(lens[:2]) + 5, 2) if where == "mid-episode"
-                       else ("sac:ReplayBuffer.sample", 3, 1))
+    target, call, k = (("envs.mdp:ResetFreeEnv.step", sum(lens[:2]) + 5, 2)
+                       if where == "mid-episode" else ("sac:ReplayBuffer.sample", 3, 1))
     p1 = interrupt_at("sac.py", tmp_path, target, call, "--total-episodes", "4", *TINY)
     assert p1.returncode == 130, p1.stderr
     assert f"resumes exactly from the checkpoint of episode {k}" in p1.stderr
@@ -219,13 +215,9 @@ def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained,
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
     assert load(path)["episode"] == k and episodes(p1.stdout) == episodes(out)[:k]
     assert len(glob.glob(os.path.join(os.path.dirname(path), "paths", "*.npy"))) == k
-    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
-    assert p.returncode == 0, p.stderr
-    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
-    for key in ("actor", "qf1", "qf2", "log_alpha", "buffer", "env", "actor_optimizer",
-                "global_step", "num_updates", "rng"):
-        assert_same_tensors(a[key], b[key], key)
+    assert_resume_completes(run, tmp_path, path, p1.stdout, out, run_dir,
+                            ("actor", "qf1", "qf2", "log_alpha", "buffer", "env",
+                             "actor_optimizer", "global_step", "num_updates", "rng"))
 
 
 def test_hard_target_update_copies_the_critics(tmp_path):

@@ -20,9 +20,9 @@ from hypothesis import strategies as st
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-from script_runs import (assert_same_tensors, episodes, interrupt_after, interrupt_at,  # noqa: E402
-                         kill_after_first_checkpoint, lengths, load, run_script, scalars,
-                         software_steps, train)
+from script_runs import (assert_resume_completes, assert_same_tensors, episodes,  # noqa: E402
+                         interrupt_after, interrupt_at, kill_after_first_checkpoint, lengths,
+                         load, run_script, scalars, software_steps, train)
 import tdmpc2  # noqa: E402
 
 torch.set_num_threads(1)  # the in-process checks: two threads only spin on a shared machine
@@ -683,12 +683,8 @@ def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained,
     assert k == (3 if where == "mid-episode" else burst - 1)
     assert f"resumes exactly from the end of episode {k}" in p1.stderr
     assert "Traceback" not in p1.stderr and episodes(p1.stdout) == episodes(out)[:k]
-    p = run(tmp_path, "--resume", path, "--total-episodes", "4")
-    assert p.returncode == 0, p.stderr
-    assert episodes(p1.stdout) + episodes(p.stdout) == episodes(out)
-    a, b = load(path), load(os.path.join(run_dir, "checkpoint.pt"))
-    for key in ("agent", "buffer", "env", "global_step", "updates", "rng"):
-        assert_same_tensors(a[key], b[key], key)
+    assert_resume_completes(run, tmp_path, path, p1.stdout, out, run_dir,
+                            ("agent", "buffer", "env", "global_step", "updates", "rng"))
 
 
 def test_resume_continues_counters_and_buffer(trained, tmp_path):
