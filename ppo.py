@@ -21,6 +21,7 @@ The paper's on-policy learner. Differences from CleanRL's ppo_continuous_action.
 - Observation / reward normaliser statistics live in the checkpoint and are restored by
   --resume and --eval-checkpoint (evaluation uses the saved observation normaliser, frozen).
 - --num-envs N steps N simulated cars (separate env instances) in a Python loop; --real allows 1.
+  The checkpoint holds the cars' episodes under way, so a resumed run drives them on exactly.
 """
 from __future__ import annotations
 
@@ -308,6 +309,29 @@ def buffer_from_torch(rollout: list[dict]) -> list[dict]:
             for ep in rollout]
 
 
+PARTIAL_KEYS = ("obs", "actions", "logprobs", "values", "rewards")
+
+
+def partial_to_torch(obs: np.ndarray, ep: dict | None) -> dict | None:
+    """A car's episode under way (None: none, its last one just ended), as tensors for the
+    checkpoint: the observation it acts on next and the steps so far (rewards in float64, as
+    collected)."""
+    if ep is None:
+        return None
+    out = {"next_obs": torch.as_tensor(obs), "return": float(ep["return"]),
+           "steps": len(ep["rewards"])}
+    for k in PARTIAL_KEYS:
+        out[k] = torch.as_tensor(np.asarray(ep[k], np.float64 if k == "rewards" else np.float32))
+    return out
+
+
+def partial_from_torch(d: dict) -> tuple[np.ndarray, dict]:
+    ep = {k: list(d[k].numpy()) if d["steps"] else [] for k in PARTIAL_KEYS}
+    ep["rewards"] = [float(r) for r in ep["rewards"]]
+    ep["return"] = float(d["return"])
+    return d["next_obs"].numpy(), ep
+
+
 # ---------------------------------------------------------------------------------------------
 # the update
 # ---------------------------------------------------------------------------------------------
@@ -590,8 +614,12 @@ def main() -> None:
             "obs_rms": normalize.rms.state_dict(), "return_rms": scale_reward.rms.state_dict(),
             "rollout": buffer_to_torch(rollout), "global_step": global_step, "episode": episode,
             "collisions": collisions, "updates": updates, "run_name": run_name, "rng": rng_state(),
-            # the cars where they stand (None: the real car), and which wait for the update
-            "env": [env.unwrapped.snapshot() for env in cars], "running": list(running)})
+            # the cars where they stand (None: the real car), which wait for the update, and
+            # the episodes under way (with several cars: the others' when one car's ended)
+            "env": [env.unwrapped.snapshot() for env in cars], "running": list(running),
+            "partial": [partial_to_torch(obs[i], ep[i]) if running[i] else None
+                        for i in range(args.num_envs)],
+            "reward_ret": scale_reward.ret.tolist()})
         saved_episode[0] = episode
 
     saved_episode = [episode]  # the episode count of the checkpoint on disk
@@ -636,24 +664,33 @@ def main() -> None:
         if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started in the background by
             signal.signal(signal.SIGINT, signal.default_int_handler)  # a script: -INT saves
     try:
-        full = sum(len(r["rewards"]) for r in rollout) >= args.num_steps
         saved = ckpt.get("env") if ckpt is not None else None
+        partial = (ckpt or {}).get("partial")  # None: a new run, or an older checkpoint
+        full = sum(len(r["rewards"]) for r in rollout) >= args.num_steps
+        if partial is not None:
+            scale_reward.ret[:] = ckpt["reward_ret"]  # the discounted returns under way
         for i, env in enumerate(cars):
             if saved is not None and saved[i] is not None:  # the sim: on exactly where it was
+                if partial is not None and partial[i] is not None:
+                    # its episode under way (or at its start) as saved: on step for step
+                    env.unwrapped.restore(saved[i], continue_episode=True)
+                    obs[i], ep[i] = partial_from_torch(partial[i])
+                    continue
                 first = env.unwrapped.restore(saved[i])
                 if full or not ckpt["running"][i]:  # update first; the reset-free reset after it
                     running[i] = False
                     continue
-                if not env.unwrapped.episode_steps:  # at an episode's start: as it was saved
+                if partial is None and not env.unwrapped.episode_steps:  # an older checkpoint
                     new_episode(i, first, update=False)  # (the normaliser has seen this obs)
                     continue
-                # its episode over (the run's end) or cut short (Ctrl-C: dropped): reset-free
+                # its episode over (the run's end), or cut short (an older checkpoint):
+                # a reset-free reset
                 first, _ = env.reset()
             else:  # a new run, or the real car (or an older checkpoint): the car starts afresh
                 first, _ = env.reset(seed=args.seed + i)
             new_episode(i, first)
-        if full:
-            running = [False] * args.num_envs  # resumed with a full rollout: update first
+        if full and partial is None:  # an older checkpoint: update first
+            running = [False] * args.num_envs
         while episode < args.total_episodes and not stop["requested"]:
             active = [i for i in range(args.num_envs) if running[i]]
             if not active:
@@ -688,6 +725,7 @@ def main() -> None:
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(x)
             action, logprob, value = action.cpu().numpy(), logprob.cpu().numpy(), value.cpu().numpy()
+            ended = False
             for j, i in enumerate(active):
                 centre, half = maps[i]
                 next_raw, reward, terminated, truncated, info = cars[i].step(centre + half * action[j])
@@ -748,8 +786,8 @@ def main() -> None:
                               f"update; the smallest run that updates: {SMALLEST_RUN}",
                               file=sys.stderr, flush=True)
                 ep[i] = None
+                ended = True
                 if episode >= args.total_episodes:
-                    checkpoint()
                     break
                 if sum(len(r["rewards"]) for r in rollout) >= args.num_steps:
                     running[i] = False  # pause until the others finish and the update is done
@@ -759,7 +797,8 @@ def main() -> None:
                     reset_driven += info["reset_steps"]
                     writer.add_scalar("charts/reset_steps", info["reset_steps"], global_step)
                     new_episode(i, first)
-                checkpoint()
+            if ended:  # after every car's step, so that the others' episodes under way resume
+                checkpoint()  # exactly from it
         interrupted = stop["requested"] and episode < args.total_episodes
     except KeyboardInterrupt:
         interrupted = True

@@ -185,11 +185,13 @@ class ResetFreeEnv(gym.Env):
                 "path": [tuple(map(plain, p)) for p in self.path],
                 "np_random": self.np_random.bit_generator.state}
 
-    def restore(self, state: dict) -> np.ndarray:
+    def restore(self, state: dict, continue_episode: bool = False) -> np.ndarray:
         """Continue exactly where ``snapshot`` left off (in place of the seeded ``reset`` that
         would put the car back at its initial pose); returns the observation. A state saved
         part-way through an episode (Ctrl-C) has the car held, as at an episode's end: call
-        ``reset()`` next whenever ``episode_steps > 0``, which drives the reset-free reset."""
+        ``reset()`` next whenever ``episode_steps > 0``, which drives the reset-free reset.
+        With ``continue_episode`` such an episode goes on instead, step for step as if never
+        saved (PPO's other cars, saved while one car's episode ended)."""
         self.car.restore(state["car"])
         if state["base"] is not None:
             self.base_policy.restore(state["base"])
@@ -208,7 +210,7 @@ class ResetFreeEnv(gym.Env):
         if self.tick_log is not None:  # this part's log starts where the saved run stood
             self.tick_log.event("restored", {"episode_steps": self.episode_steps,
                                              "pose": self.car.info().get("pose")})
-        if self.episode_steps and not self.episode_over:
+        if self.episode_steps and not self.episode_over and not continue_episode:
             self.car.hold()  # saved mid-episode: stop as the episode's end would have
             self.episode_over = True
         return self._obs()

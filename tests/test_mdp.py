@@ -831,6 +831,34 @@ def test_a_restored_env_drives_on_exactly_as_the_one_it_was_saved_from(gap):
     assert not np.array_equal(drive(c, k, 1)[1][0][0], log_a[0][0])
 
 
+@pytest.mark.parametrize("gap", [False, True])
+def test_a_state_saved_mid_episode_continues_the_episode_when_asked(gap):
+    """restore(..., continue_episode=True) of a car 25 steps into its episode: the episode
+    goes on step for step as in the env it was saved from (the same observations, rewards,
+    end and driving measures), with sensor noise, late readings and commands in the gap."""
+    cfg = EnvConfig(max_episode_steps=60)
+    if gap:
+        cfg = EnvConfig(max_episode_steps=60, lidar_noise=0.03, imu_noise=0.05, obs_delay=1,
+                        action_delay=2, tyre_model="saturating", pause_brake=True)
+    acts = np.random.default_rng(1).uniform([0.5, -0.3], [2.5, 0.3], (60, 2))
+    a = envs.make(cfg)
+    a.reset(seed=4)
+    for k in range(25):
+        assert not any(a.step(acts[k])[2:4])
+    saved = a.unwrapped.snapshot()
+    b = envs.make(cfg)
+    obs_b = b.unwrapped.restore(saved, continue_episode=True)
+    assert np.array_equal(obs_b, a.unwrapped._obs()) and not b.unwrapped.episode_over
+    assert b.unwrapped.car.state == a.unwrapped.car.state  # not held
+    k, done = 25, False
+    while not done:
+        oa, ra, ta, ua, _ = a.step(acts[k])
+        ob, rb, tb, ub, _ = b.step(acts[k])
+        assert np.array_equal(oa, ob) and (ra, ta, ua) == (rb, tb, ub)
+        done, k = ta or ua, k + 1
+    assert b.unwrapped.episode_steps == k and a.unwrapped.episode_stats() == b.unwrapped.episode_stats()
+
+
 def test_a_state_saved_mid_episode_holds_the_car_and_resumes_with_a_reset_free_reset():
     a = envs.make(EnvConfig(pause_brake=True))
     a.reset(seed=2)

@@ -164,6 +164,36 @@ def test_a_ctrl_c_in_the_sim_keeps_the_last_episode_and_resumes_exactly(trained,
                              "global_step", "updates", "rng"))
 
 
+def test_two_cars_resume_exactly_with_one_car_mid_episode(tmp_path):
+    """Two cars out of step: car 1's episode ends (a collision, the rollout full: it waits for
+    the update) while car 0 is 63 steps into its own; a Ctrl-C 4 steps later keeps that
+    checkpoint, and the resume drives car 0's episode on from step 63 and gives the
+    uninterrupted run bit for bit (the episode under way, its discounted return for the reward
+    scale, which car waits). It used to drop that episode and start car 0 afresh with a
+    reset-free reset."""
+    args = ["--num-envs", "2", "--total-episodes", "6", *TINY, "--env.max-episode-steps", "80"]
+    (tmp_path / "whole").mkdir()
+    whole = run(tmp_path / "whole", *args)
+    assert whole.returncode == 0, whole.stderr
+    lens = [n for _, _, n, _ in episodes(whole.stdout)]
+    assert lens[:3] == [80, 80, 63]  # seed 1: both cars' first episodes, then car 1 collides
+    (tmp_path / "cut").mkdir()
+    p1 = interrupt_at("ppo.py", tmp_path / "cut", "envs.mdp:ResetFreeEnv.step", 2 * 80 + 2 * 63 + 4,
+                      *args)
+    assert p1.returncode == 130, p1.stderr
+    (path,) = glob.glob(str(tmp_path / "cut" / "runs" / "*" / "checkpoint.pt"))
+    ck = load(path)
+    assert ck["episode"] == 3 and "at episode 3:" in p1.stderr
+    on, waits = ck["partial"]
+    assert ck["running"] == [True, False] and waits is None and on["steps"] == 63
+    assert ck["env"][0]["episode_steps"] == 63 and ck["reward_ret"][0] != 0.0
+    (whole_dir,) = glob.glob(str(tmp_path / "whole" / "runs" / "*"))
+    assert_resume_completes(run, tmp_path / "cut", path, p1.stdout, whole.stdout, whole_dir,
+                            ("agent", "optimizer", "obs_rms", "return_rms", "rollout", "env",
+                             "running", "partial", "reward_ret", "global_step", "updates",
+                             "rng"), total="6")
+
+
 def test_resume_continues_counters_rollout_and_normalisers(tmp_path):
     p = run(tmp_path, "--total-episodes", "1", *TINY, "--num-steps", "100000")
     assert p.returncode == 0, p.stderr
