@@ -318,15 +318,14 @@ def partial_to_torch(obs: np.ndarray, ep: dict | None) -> dict | None:
     collected)."""
     if ep is None:
         return None
-    out = {"next_obs": torch.as_tensor(obs), "return": float(ep["return"]),
-           "steps": len(ep["rewards"])}
+    out = {"next_obs": torch.as_tensor(obs), "return": float(ep["return"])}
     for k in PARTIAL_KEYS:
         out[k] = torch.as_tensor(np.asarray(ep[k], np.float64 if k == "rewards" else np.float32))
     return out
 
 
 def partial_from_torch(d: dict) -> tuple[np.ndarray, dict]:
-    ep = {k: list(d[k].numpy()) if d["steps"] else [] for k in PARTIAL_KEYS}
+    ep = {k: list(d[k].numpy()) for k in PARTIAL_KEYS}
     ep["rewards"] = [float(r) for r in ep["rewards"]]
     ep["return"] = float(d["return"])
     return d["next_obs"].numpy(), ep

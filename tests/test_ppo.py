@@ -185,7 +185,7 @@ def test_two_cars_resume_exactly_with_one_car_mid_episode(tmp_path):
     ck = load(path)
     assert ck["episode"] == 3 and "at episode 3:" in p1.stderr
     on, waits = ck["partial"]
-    assert ck["running"] == [True, False] and waits is None and on["steps"] == 63
+    assert ck["running"] == [True, False] and waits is None and len(on["rewards"]) == 63
     assert ck["env"][0]["episode_steps"] == 63 and ck["reward_ret"][0] != 0.0
     (whole_dir,) = glob.glob(str(tmp_path / "whole" / "runs" / "*"))
     assert_resume_completes(run, tmp_path / "cut", path, p1.stdout, whole.stdout, whole_dir,
