@@ -152,6 +152,46 @@ def test_a_missing_readme_is_one_line(tmp_path):
     assert str(e.value).startswith("error: --readme")
 
 
+def test_the_readme_stamp_names_the_commit_the_rebuild_started_from(tmp_path):
+    # a checkout whose README and figure table are tracked and stale: the rebuild rewrites both,
+    # and its stamp must name the clean commit it read, not mark its own output "-dirty"
+    import json
+    import subprocess
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    repo = tmp_path / "repo"
+    (repo / "docs").mkdir(parents=True)
+
+    def git(*cmd):
+        return subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c",
+                               "user.email=t@t", *cmd], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    readme = repo / "README.md"
+    readme.write_text("x\n<!-- plot:stats_sweep_sim -->\nold\n<!-- /plot:stats_sweep_sim -->\n")
+    (repo / "docs" / "sweep_sim_table.md").write_text("old\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "one")
+    head = git("rev-parse", "HEAD")[:7]
+    run = tmp_path / "sweep_sim" / "sac__s1"  # the sweep lies outside the checkout
+    w = SummaryWriter(str(run / "runs" / "ResetFreeRacing-v0__sac__1__1"))
+    for k in range(1, 41):
+        w.add_scalar("charts/episodic_return", float(k), 100 * k)
+    w.close()
+    (run / "done.json").write_text(json.dumps({"seconds": 60.0, "rc": 0}))
+    argv = [str(tmp_path / "sweep_sim"), "--out", str(repo / "docs"), "--readme", str(readme),
+            "--bootstrap-reps", "20"]
+    plot.main(argv)
+    assert (repo / "docs" / "sweep_sim_table.md").read_text() != "old\n"  # it did rewrite
+    assert f"(written by tools/plot.py at {head} on " in readme.read_text()
+    git("commit", "-q", "-am", "two")
+    readme.write_text(readme.read_text() + "a hand edit\n")  # not committed: the stamp says so
+    plot.main(argv)
+    assert f"(written by tools/plot.py at {git('rev-parse', 'HEAD')[:7]}-dirty on " in \
+        readme.read_text()
+
+
 def test_a_verdict_on_fewer_seeds_than_the_study_runs_is_marked_provisional():
     # TD-MPC2 (3 seeds in the study) with 1 finished run, peaking and varying most; SAC with 4
     # of its 5: the claims that rest on them say so, the PPO claim (5 seeds each) does not

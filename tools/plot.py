@@ -744,6 +744,9 @@ def main(argv=None) -> int:
     for s in a.sweeps:
         if not os.path.isdir(s):
             sys.exit(f"error: {s} is not a folder")
+    # the commit the stamp names, read before this run writes anything: the figures it rewrites
+    # are tracked files, so reading it afterwards would mark every rebuild "-dirty"
+    head = envs.git_commit(os.path.dirname(os.path.abspath(a.readme))) if a.readme else None
     import matplotlib
     matplotlib.use("Agg")
     os.makedirs(a.out, exist_ok=True)
@@ -798,7 +801,6 @@ def main(argv=None) -> int:
         blocks["claims"] = cl
     if a.readme:
         import time
-        head = envs.git_commit(os.path.dirname(os.path.abspath(a.readme)))
         commit = f"{head[0][:7]}{'-dirty' if head[1] else ''}" if head else ""
         stamp = (f"(written by tools/plot.py at {commit or 'an unknown commit'} on "
                  f"{time.strftime('%Y-%m-%d')} from {', '.join(a.sweeps)})")
