@@ -171,6 +171,40 @@ def test_plot_from_real_runs(swept):
     assert any(l.startswith("| ppo | 1 | ") for l in table.splitlines())
 
 
+def test_eval_drives_again_an_inference_run_stopped_part_way(tmp_path):
+    # a session's end can stop an inference run mid-way; its *_eval folder then holds some
+    # episodes, so the folder alone must not mark the run as evaluated
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import plot
+    out = tmp_path / "sweep_sim"
+    assert sweep(out).returncode == 0
+    ev = [f"{REPO}/tools/sweep.py", "--out", str(out), "--methods", "ppo", "mppi", "--seeds", "1",
+          "--args", TINY, "--eval", "3"]
+    r = run(ev + ["--dry-run"], cwd=tmp_path)  # lists the inference run, starts nothing
+    assert r.returncode == 0 and "1 of 1 learner runs trained, 0 already evaluated, 1 to evaluate" \
+        in r.stdout, r.stdout + r.stderr
+    assert re.search(r"ppo__s1 eval: .*--eval-checkpoint \S+checkpoint\.pt --eval-episodes 3", r.stdout)
+    assert not glob.glob(f"{out}/ppo__s1/runs/*_eval") and not (out / "ppo__s1/eval_log.txt").exists()
+    r = run(ev, cwd=tmp_path)
+    assert r.returncode == 0 and "ppo__s1 eval: ok" in r.stdout, r.stdout + r.stderr
+    (folder,) = glob.glob(f"{out}/ppo__s1/runs/*_eval")
+    assert len(plot.eval_episodes(folder)[0]) == 3
+    # stopped part-way: no end line in its log, its last episode missing
+    log = out / "ppo__s1" / "eval_log.txt"
+    log.write_text("".join(l for l in log.read_text().splitlines(True)
+                           if not l.startswith("eval mean return")))
+    os.remove(sorted(glob.glob(f"{folder}/paths/episode_*.npy"))[-1])
+    r = run(ev, cwd=tmp_path)
+    assert r.returncode == 0 and "0 already evaluated, 1 to evaluate" in r.stdout, r.stdout
+    assert "ppo__s1 eval: removing the unfinished inference run" in r.stdout
+    (again,) = glob.glob(f"{out}/ppo__s1/runs/*_eval")
+    assert len(plot.eval_episodes(again)[0]) == 3  # its episodes once, not beside the old ones
+    assert len(glob.glob(f"{again}/paths/episode_*.npy")) == 3
+    assert log.read_text().count("eval mean return") == 1
+    r = run(ev, cwd=tmp_path)
+    assert "1 already evaluated, 0 to evaluate" in r.stdout and "eval: ok" not in r.stdout
+
+
 def test_capture_video_writes_mp4(tmp_path):
     r = run([f"{REPO}/mppi.py", "--total-episodes", "1", "--capture-video", *TINY.split()],
             cwd=tmp_path)

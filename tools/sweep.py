@@ -78,8 +78,10 @@ def parse(argv=None) -> argparse.Namespace:
                    help="another episode budget for one method (and its -residual variant), "
                         "e.g. --budget tdmpc2=40 (repeatable)")
     p.add_argument("--eval", type=int, default=0, metavar="EPISODES",
-                   help="instead of training: evaluate every finished learner run that has no "
-                        "eval yet with --eval-checkpoint for this many episodes (Fig. 5)")
+                   help="instead of training: evaluate every finished learner run whose "
+                        "inference run has not run to its end (one stopped part-way is driven "
+                        "again from its start) with --eval-checkpoint for this many episodes "
+                        "(Fig. 5); with --dry-run, print those inference runs and exit")
     p.add_argument("--print-commands", action="store_true",
                    help="print one shell line per run not yet finished, and exit")
     p.add_argument("--launcher", choices=("local", "slurm"), default="local",
@@ -313,16 +315,40 @@ def _run_locked(a, method, seed, folder, header, on_start, preexec_fn,
     return run_key(method, seed), rc, seconds
 
 
-def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
-    """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval)."""
-    folder = os.path.join(a.out, run_key(method, seed))
-    ckpt, _ = progress(folder)
+EVAL_LOG = "eval_log.txt"
+EVAL_END = "eval mean return"  # the learners' last line of an inference run, printed once it ends
+
+
+def eval_finished(folder: str) -> bool:
+    """Whether a run's inference run ran to its end. Its runs/*_eval folder alone does not say:
+    an inference run stopped part-way (a session's end) leaves one with some episodes in it."""
+    try:
+        with open(os.path.join(folder, EVAL_LOG)) as f:
+            return any(line.startswith(EVAL_END) for line in f)
+    except FileNotFoundError:
+        return False
+
+
+def eval_command(a: argparse.Namespace, method: str, seed: int) -> list[str]:
+    ckpt, _ = progress(os.path.join(a.out, run_key(method, seed)))
     cmd = command(a, method, seed)[:2] + ["--eval-checkpoint", ckpt, "--eval-episodes",
                                           str(a.eval), "--seed", str(seed),
                                           "--threads", str(a.threads)]
-    cmd += (GAP_ARGS if a.gap else []) + shlex.split(a.args)
+    return cmd + (GAP_ARGS if a.gap else []) + shlex.split(a.args)
+
+
+def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
+    """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval)."""
+    folder = os.path.join(a.out, run_key(method, seed))
+    cmd = eval_command(a, method, seed)
+    # an unfinished inference run is driven again from its start (10 episodes take minutes):
+    # its folder goes first, or the new run's events would land beside the old run's
+    for stale in glob.glob(os.path.join(folder, "runs", "*_eval")):
+        print(f"{run_key(method, seed)} eval: removing the unfinished inference run "
+              f"{os.path.relpath(stale, a.out)}", flush=True)
+        shutil.rmtree(stale)
     t0 = time.time()
-    with open(os.path.join(folder, "eval_log.txt"), "w") as log:
+    with open(os.path.join(folder, EVAL_LOG), "w") as log:
         log.write(f"$ {shlex.join(cmd)}\n")
         log.flush()
         rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
@@ -463,9 +489,18 @@ def main(argv=None) -> int:
                  "to submit to (run it on the cluster's login node; --dry-run shows the jobs here)")
     jobs = [(m, s) for s in a.seeds for m in a.methods]
     if a.eval:
-        jobs = [(m, s) for m, s in jobs if METHODS[m][0] != "mppi.py"
-                and os.path.isfile(os.path.join(a.out, run_key(m, s), DONE))
-                and not glob.glob(os.path.join(a.out, run_key(m, s), "runs", "*_eval"))]
+        learners = [(m, s) for m, s in jobs if METHODS[m][0] != "mppi.py"]
+        trained = [(m, s) for m, s in learners
+                   if os.path.isfile(os.path.join(a.out, run_key(m, s), DONE))]
+        jobs = [(m, s) for m, s in trained
+                if not eval_finished(os.path.join(a.out, run_key(m, s)))]
+        print(f"sweep {a.out} --eval {a.eval}: {len(trained)} of {len(learners)} learner runs "
+              f"trained, {len(trained) - len(jobs)} already evaluated, {len(jobs)} to evaluate",
+              flush=True)
+        if a.dry_run:
+            for m, s in jobs:
+                print(f"{run_key(m, s)} eval: {shlex.join(eval_command(a, m, s))}")
+            return 0
         with ThreadPoolExecutor(a.workers) as pool:
             results = list(pool.map(lambda j: eval_one(a, *j), jobs))
         for key, rc, sec in results:
