@@ -502,7 +502,7 @@ def save(fig, path: str) -> None:
 
 def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> None:
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     groups = by_method(runs)
     for m, rs in groups.items():
         if m == "mppi":
@@ -524,7 +524,8 @@ def plot_returns(runs: list[Run], title: str, path: str, smooth: int = 5) -> Non
     ax.set_ylabel(f"episode return ({smooth}-episode moving average)")
     ax.set_title(f"{title}: return per episode, mean and std over seeds")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    # beside the axes: inside, any corner hides some method's band (six of them cross the plot)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     save(fig, path)
 
 
