@@ -194,6 +194,13 @@ def test_eval_drives_again_an_inference_run_stopped_part_way(tmp_path):
     log.write_text("".join(l for l in log.read_text().splitlines(True)
                            if not l.startswith("eval mean return")))
     os.remove(sorted(glob.glob(f"{folder}/paths/episode_*.npy"))[-1])
+    # while another sweep evaluates it (it holds the run's lock), this one leaves it alone
+    import fcntl
+    with open(out / "ppo__s1" / ".running", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        r = run(ev, cwd=tmp_path)
+    assert r.returncode == 0 and "ppo__s1 eval: skipped, another sweep is running it" in r.stdout
+    assert len(glob.glob(f"{folder}/paths/episode_*.npy")) == 2 and "removing" not in r.stdout
     r = run(ev, cwd=tmp_path)
     assert r.returncode == 0 and "0 already evaluated, 1 to evaluate" in r.stdout, r.stdout
     assert "ppo__s1 eval: removing the unfinished inference run" in r.stdout

@@ -337,23 +337,31 @@ def eval_command(a: argparse.Namespace, method: str, seed: int) -> list[str]:
     return cmd + (GAP_ARGS if a.gap else []) + shlex.split(a.args)
 
 
-def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int, float]:
-    """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval)."""
-    folder = os.path.join(a.out, run_key(method, seed))
-    cmd = eval_command(a, method, seed)
-    # an unfinished inference run is driven again from its start (10 episodes take minutes):
-    # its folder goes first, or the new run's events would land beside the old run's
-    for stale in glob.glob(os.path.join(folder, "runs", "*_eval")):
-        print(f"{run_key(method, seed)} eval: removing the unfinished inference run "
-              f"{os.path.relpath(stale, a.out)}", flush=True)
-        shutil.rmtree(stale)
-    t0 = time.time()
-    with open(os.path.join(folder, EVAL_LOG), "w") as log:
-        log.write(f"$ {shlex.join(cmd)}\n")
-        log.flush()
-        rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
-                             env=dict(os.environ, PYTHONPATH=REPO))
-    return run_key(method, seed) + " eval", rc, time.time() - t0
+def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int | None, float]:
+    """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval). rc None:
+    another sweep holds the run's lock (it is evaluating it), so this one left it alone."""
+    key, folder = run_key(method, seed) + " eval", os.path.join(a.out, run_key(method, seed))
+    with open(os.path.join(folder, LOCK), "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return key, None, 0.0
+        if eval_finished(folder):  # by a sweep that held the lock until just now
+            return key, 0, 0.0
+        cmd = eval_command(a, method, seed)
+        # an unfinished inference run is driven again from its start (10 episodes take
+        # minutes): its folder goes first, or the new run's events would land beside the old's
+        for stale in glob.glob(os.path.join(folder, "runs", "*_eval")):
+            print(f"{key}: removing the unfinished inference run {os.path.relpath(stale, a.out)}",
+                  flush=True)
+            shutil.rmtree(stale)
+        t0 = time.time()
+        with open(os.path.join(folder, EVAL_LOG), "w") as log:
+            log.write(f"$ {shlex.join(cmd)}\n")
+            log.flush()
+            rc = subprocess.call(cmd, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
+                                 env=dict(os.environ, PYTHONPATH=REPO), pass_fds=(lock.fileno(),))
+        return key, rc, time.time() - t0
 
 
 # --------------------------------------------------------------- the Slurm launcher (submitit)
@@ -504,6 +512,10 @@ def main(argv=None) -> int:
         with ThreadPoolExecutor(a.workers) as pool:
             results = list(pool.map(lambda j: eval_one(a, *j), jobs))
         for key, rc, sec in results:
+            if rc is None:
+                print(f"{key}: skipped, another sweep is running it (it holds "
+                      f"{os.path.join(a.out, key.split()[0], LOCK)})", flush=True)
+                continue
             print(f"{key}: {'ok' if rc == 0 else f'FAILED (rc {rc}), see eval_log.txt'} "
                   f"in {sec / 60:.1f} min", flush=True)
         return 1 if any(rc for _, rc, _ in results) else 0
