@@ -19,6 +19,7 @@ over the same folder, started by mistake or to share the work, skips the runs th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import glob
 import json
@@ -253,6 +254,19 @@ ELAPSED_EVERY = 5.0  # seconds between writes of a running run's elapsed.txt
 LOCK = ".running"
 
 
+@contextlib.contextmanager
+def run_lock(folder: str):
+    """The run folder's lock: yields its open file (pass its fileno() to the script, so that a
+    script that outlives its sweep still holds it), or None while another process holds it."""
+    with open(os.path.join(folder, LOCK), "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield None
+            return
+        yield lock
+
+
 def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
             on_start=None, preexec_fn=None) -> tuple[str, int | None, float]:
     """Run, resume or skip one run in its folder. Both launchers call this (Slurm's inside the
@@ -260,10 +274,8 @@ def run_one(a: argparse.Namespace, method: str, seed: int, header: str = "",
     sweep holds the run's lock, so this one left it alone."""
     folder = os.path.join(a.out, run_key(method, seed))
     os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, LOCK), "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+    with run_lock(folder) as lock:
+        if lock is None:
             return run_key(method, seed), None, 0.0
         return _run_locked(a, method, seed, folder, header, on_start, preexec_fn, lock.fileno())
 
@@ -340,11 +352,10 @@ def eval_command(a: argparse.Namespace, method: str, seed: int) -> list[str]:
 def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int | None, float]:
     """--eval-checkpoint of a finished run, in its folder (-> runs/{run_name}_eval). rc None:
     another sweep holds the run's lock (it is evaluating it), so this one left it alone."""
-    key, folder = run_key(method, seed) + " eval", os.path.join(a.out, run_key(method, seed))
-    with open(os.path.join(folder, LOCK), "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+    key = run_key(method, seed)
+    folder = os.path.join(a.out, key)
+    with run_lock(folder) as lock:
+        if lock is None:
             return key, None, 0.0
         if eval_finished(folder):  # by a sweep that held the lock until just now
             return key, 0, 0.0
@@ -352,7 +363,7 @@ def eval_one(a: argparse.Namespace, method: str, seed: int) -> tuple[str, int | 
         # an unfinished inference run is driven again from its start (10 episodes take
         # minutes): its folder goes first, or the new run's events would land beside the old's
         for stale in glob.glob(os.path.join(folder, "runs", "*_eval")):
-            print(f"{key}: removing the unfinished inference run {os.path.relpath(stale, a.out)}",
+            print(f"{key} eval: removing the unfinished inference run {os.path.relpath(stale, a.out)}",
                   flush=True)
             shutil.rmtree(stale)
         t0 = time.time()
@@ -513,10 +524,10 @@ def main(argv=None) -> int:
             results = list(pool.map(lambda j: eval_one(a, *j), jobs))
         for key, rc, sec in results:
             if rc is None:
-                print(f"{key}: skipped, another sweep is running it (it holds "
-                      f"{os.path.join(a.out, key.split()[0], LOCK)})", flush=True)
+                print(f"{key} eval: skipped, another sweep is running it (it holds "
+                      f"{os.path.join(a.out, key, LOCK)})", flush=True)
                 continue
-            print(f"{key}: {'ok' if rc == 0 else f'FAILED (rc {rc}), see eval_log.txt'} "
+            print(f"{key} eval: {'ok' if rc == 0 else f'FAILED (rc {rc}), see eval_log.txt'} "
                   f"in {sec / 60:.1f} min", flush=True)
         return 1 if any(rc for _, rc, _ in results) else 0
     if a.print_commands:
